@@ -1,0 +1,1 @@
+"""Readers of real LiDAR formats and augmentation."""

@@ -1,0 +1,1 @@
+"""FSD network modules."""

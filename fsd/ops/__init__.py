@@ -1,0 +1,1 @@
+"""Pure, device-agnostic ops of FSD (voxelization, pooling, CCL, boxes, windows)."""

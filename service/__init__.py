@@ -1,0 +1,1 @@
+"""The zenoh detection worker: settings, codec, transport, batcher, predictor, worker, health, CLI."""
