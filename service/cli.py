@@ -1,29 +1,175 @@
-"""`fsd-service` command line: run / publish / echo / health / demo."""
+"""`fsd-service` command line: run / publish / echo / health / demo. Parses flags and calls one function."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
+
+from service.settings import StartupError
+
+
+def _zenoh_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh (flags override FSD_* environment variables)")
+    g.add_argument("--mode", choices=["peer", "client", "router"], help="session mode (default peer)")
+    g.add_argument("--listen", action="append", help="endpoint to listen on, repeatable (e.g. tcp/127.0.0.1:7447)")
+    g.add_argument("--connect", action="append", help="endpoint to connect to, repeatable")
+    g.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file used as the base")
+    g.add_argument(
+        "--multicast-scouting", action="store_true", default=None, help="enable UDP multicast scouting (off by default)"
+    )
+
+
+def _zenoh_overrides(args: argparse.Namespace) -> dict:
+    return {
+        "mode": args.mode,
+        "listen": args.listen,
+        "connect": args.connect,
+        "zenoh_config": args.zenoh_config,
+        "multicast_scouting": args.multicast_scouting,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fsd-service", description="FSD detection service on zenoh")
+    parser = argparse.ArgumentParser(prog="fsd-service", description="FSD LiDAR detection service on zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, text in [
-        ("run", "run the detection worker"),
-        ("publish", "publish point clouds"),
-        ("echo", "print detections, health and latency"),
-        ("health", "query worker health"),
-        ("demo", "worker + simulated publisher + echo in one command"),
-    ]:
-        sub.add_parser(name, help=text)
+
+    run = sub.add_parser("run", help="run the detection worker")
+    _zenoh_flags(run)
+    run.add_argument("--worker-id", help="worker id (default <host>-<pid>)")
+    run.add_argument("--input-key", help="key expression of the clouds (default lidar/*/points)")
+    run.add_argument("--checkpoint", help="checkpoint path or preset name (default: shipped 'cpu')")
+    run.add_argument("--device", help="cpu | cuda | cuda:N (default cpu)")
+    run.add_argument("--max-batch", type=int, help="largest batch (default 4)")
+    run.add_argument("--max-wait-ms", type=float, help="longest wait to fill a batch, ms (default 5)")
+    run.add_argument("--inbox-depth", type=int, help="clouds kept per sensor (default 1: latest wins)")
+    run.add_argument("--max-points", type=int, help="most points per cloud (default 2000000)")
+    run.add_argument("--nonfinite", choices=["reject", "drop"], help="NaN/Inf policy (default reject)")
+    run.add_argument("--health-period-s", type=float, help="health publication period, s (default 1)")
+    run.add_argument("--warn-processing-ms", type=float, help="diagnostic warn threshold, ms (default 200)")
+    run.add_argument("--error-after-ms", type=float, help="sustained-over time before error, ms (default 1000)")
+    run.add_argument("--drain-timeout-s", type=float, help="SIGTERM drain timeout, s (default 10)")
+    run.add_argument("--warmup-points", type=int, help="points of the warm-up cloud (default 20000, 0: skip)")
+    run.add_argument("--sensors", help='per-sensor settings as JSON, e.g. \'[{"sensor_id":"kitti","z_offset":1.73}]\'')
+    run.add_argument("--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch")
+
+    pub = sub.add_parser("publish", help="publish point clouds (simulated or from files), BLOCK congestion control")
+    _zenoh_flags(pub)
+    pub.add_argument("--source", choices=["sim", "files"], default="sim")
+    pub.add_argument("--sensor", action="append", help="sensor id, repeatable (default: front)")
+    pub.add_argument("--files", nargs="+", type=Path, default=[], help="KITTI .bin / AV2 .feather / nuScenes / .pcd / .npy")
+    pub.add_argument("--format", dest="fmt", help="file format (default: inferred)")
+    pub.add_argument("--frame", choices=["canonical", "sensor"], default="canonical", help="publish canonical or sensor-frame points")
+    pub.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor (0: as fast as possible)")
+    pub.add_argument("--count", type=int, default=0, help="sweeps per sensor (0: until interrupted)")
+    pub.add_argument("--seed", type=int, default=0, help="simulator seed")
+    pub.add_argument("--max-points", type=int, help="subsample each cloud to at most this many points")
+    pub.add_argument("--wait-subscriber-s", type=float, default=10.0, help="wait for a subscriber first, s")
+
+    echo = sub.add_parser("echo", help="print a live table of detections, health, latency and errors")
+    _zenoh_flags(echo)
+    echo.add_argument("--count", type=int, default=0, help="stop after this many detections (0: never)")
+    echo.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: never)")
+    echo.add_argument("--no-health", action="store_true", help="hide health lines")
+
+    health = sub.add_parser("health", help="query worker health; exit 0 only when a worker is ready")
+    _zenoh_flags(health)
+    health.add_argument("--worker-id", help="one worker (default: any)")
+    health.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer")
+    health.add_argument("--json", action="store_true", help="print the full HealthV1 JSON")
+
+    demo = sub.add_parser("demo", help="worker + simulated publisher + echo in one command, then a summary")
+    demo.add_argument("--frames", type=int, default=30, help="sweeps per sensor to publish")
+    demo.add_argument("--sensors", type=int, default=1, help="number of simulated sensors")
+    demo.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor")
+    demo.add_argument("--checkpoint", default="cpu", help="checkpoint path or preset (default: shipped 'cpu')")
+    demo.add_argument("--device", default="cpu")
+    demo.add_argument("--max-points", type=int, help="subsample each simulated cloud to at most this many points")
+    demo.add_argument("--port", type=int, help="loopback port for the worker (default: a free one)")
+    demo.add_argument("--quiet", action="store_true", help="print only the summary")
     return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    from service.settings import load_worker_settings
+    from service.worker import run_worker
+
+    sensors = None
+    if args.sensors is not None:
+        try:
+            sensors = json.loads(args.sensors)
+        except json.JSONDecodeError as exc:
+            raise StartupError(f"--sensors is not valid JSON: {exc}") from None
+    settings = load_worker_settings(
+        **_zenoh_overrides(args),
+        worker_id=args.worker_id,
+        input_key=args.input_key,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        max_batch=args.max_batch,
+        max_wait_ms=args.max_wait_ms,
+        inbox_depth=args.inbox_depth,
+        max_points=args.max_points,
+        nonfinite=args.nonfinite,
+        health_period_s=args.health_period_s,
+        warn_processing_ms=args.warn_processing_ms,
+        error_after_ms=args.error_after_ms,
+        drain_timeout_s=args.drain_timeout_s,
+        warmup_points=args.warmup_points,
+        sensors=sensors,
+        debug_extra_latency_ms=args.debug_extra_latency_ms,
+    )
+    return run_worker(settings)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    print(f"fsd-service {args.command}: not implemented yet", file=sys.stderr)
-    return 2
+    try:
+        if args.command == "run":
+            return _run(args)
+        if args.command == "demo":
+            from service.demo import run_demo
+
+            return run_demo(
+                frames=args.frames,
+                num_sensors=args.sensors,
+                rate_hz=args.rate,
+                checkpoint=args.checkpoint,
+                device=args.device,
+                max_points=args.max_points,
+                port=args.port,
+                quiet=args.quiet,
+            )
+        from service.settings import load_client_settings
+
+        settings = load_client_settings(**_zenoh_overrides(args))
+        if args.command == "publish":
+            from service.tools import run_publish
+
+            return run_publish(
+                settings,
+                sensors=args.sensor or ["front"],
+                source=args.source,
+                files=args.files,
+                fmt=args.fmt,
+                frame=args.frame,
+                rate_hz=args.rate,
+                count=args.count,
+                seed=args.seed,
+                max_points=args.max_points,
+                wait_subscriber_s=args.wait_subscriber_s,
+            )
+        if args.command == "echo":
+            from service.tools import run_echo
+
+            return run_echo(settings, args.count, args.duration, not args.no_health)
+        from service.tools import run_health
+
+        return run_health(settings, args.worker_id, args.timeout, args.json)
+    except StartupError as exc:
+        print(f"fsd-service {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

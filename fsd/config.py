@@ -1,0 +1,196 @@
+"""Configuration of FSD as frozen dataclasses with paper-matching defaults and named presets.
+
+Presets are data (`PRESETS`): `paper` follows the paper's Waymo/AV2 settings (4 SST blocks of width 128),
+`cpu` keeps every component but is sized for a 2-core CPU, `tiny` is for tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+from fsd.structures import CLASS_NAMES
+
+Variant = Literal["plain", "agg", "nogc", "full"]
+
+
+@dataclass(frozen=True)
+class VoxelConfig:
+    """Dynamic voxelization (Sec. 3.1): voxel size and the model's point-cloud range, metres."""
+
+    voxel_size: tuple[float, float, float] = (0.32, 0.32, 6.0)  # pillars, as the paper's SST encoder
+    pc_range: tuple[float, float, float, float, float, float] = (-204.8, -204.8, -1.0, 204.8, 204.8, 5.0)
+    vfe_channels: tuple[int, ...] = (64, 64)  # DynamicVFE point-MLP widths, each followed by max pooling
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """SST-style single-stride sparse regional attention (Sec. 3.1, SST)."""
+
+    d_model: int = 128
+    num_heads: int = 8
+    num_blocks: int = 4  # each block = one regular + one shifted-window layer
+    ffn_dim: int = 256
+    window: tuple[int, int] = (12, 12)  # voxels per window in x and y; shifted layers move by half
+    grouping: Literal["bucket", "flat"] = "bucket"  # padded token-count buckets, or equal-size flat groups
+    buckets: tuple[int, ...] = (16, 32, 64, 144)  # bucket lengths; windows above the last are split
+    flat_group: int = 64  # tokens per group when grouping == "flat"
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Per-point segmentation + voting head (Sec. 3.2)."""
+
+    hidden: tuple[int, ...] = (128, 128)
+    focal_gamma: float = 2.0
+    focal_alpha: float = 0.25
+
+
+@dataclass(frozen=True)
+class GroupingConfig:
+    """Instance Point Grouping (Sec. 3.2): per-class thresholds and class-aware CCL, one entry per class."""
+
+    score_thresh: tuple[float, ...] = (0.3, 0.3, 0.3, 0.25, 0.25)  # car, truck, bus, ped, cyclist
+    cluster_cell: tuple[float, ...] = (0.3, 0.5, 0.5, 0.05, 0.2)  # BEV cell for vote pre-voxelization, m
+    link_dist: tuple[float, ...] = (0.6, 1.0, 1.0, 0.1, 0.4)  # CCL xy link distance, m
+    min_votes_per_cell: int = 2  # cells with fewer votes are discarded
+    warmup_topk: tuple[int, ...] = (600, 300, 300, 200, 200)  # training warm-up: top-k per class per batch
+    warmup_steps: int = 4000  # steps of top-k foreground before thresholds apply
+    buffer: float = 0.3  # threshold buffer after warm-up, decays linearly to 0
+    buffer_steps: int = 8000
+    max_fg_per_class: int = 8000  # cap of foreground points per class per frame (latency guard)
+    max_groups: int = 500  # cap of groups per frame, by group size
+
+
+@dataclass(frozen=True)
+class SIRConfig:
+    """Sparse Instance Recognition (Sec. 3.3, Eq. 1-2)."""
+
+    num_layers: int = 3
+    width: int = 128
+    gate: Literal["concat", "multiplicative"] = "concat"  # paper: concat offset; official: relMLP gate
+    head_hidden: int = 512
+    xyz_norm: tuple[float, float, float] = (20.0, 20.0, 4.0)
+
+
+@dataclass(frozen=True)
+class CorrectionConfig:
+    """Group correction + SIR2 (Sec. 3.4)."""
+
+    num_layers: int = 6
+    width: int = 128
+    enlarge: float = 0.5  # added to l, w and h of each proposal, m
+    max_points_per_box: int = 256
+    head_hidden: int = 256
+    pos_iou: tuple[float, ...] = (0.5, 0.5, 0.5, 0.35, 0.35)  # proposal positive if 3D IoU >= this
+    max_proposals: int = 300  # per frame, after stage-1 NMS at test
+
+
+@dataclass(frozen=True)
+class TestConfig:
+    """Decoding and NMS."""
+
+    score_thresh: float = 0.1
+    nms_iou: float = 0.25
+    max_det: int = 300
+    final_score: Literal["iou", "product"] = "iou"  # paper: IoU-branch score; product: sqrt(s1 * iou)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of L_sem, L_vote, L_reg, L_cls, L_res, L_iou (Sec. 3.5)."""
+
+    sem: float = 1.0
+    vote: float = 1.0
+    cls: float = 1.0
+    reg: float = 1.0
+    res: float = 1.0
+    iou: float = 1.0
+
+
+@dataclass(frozen=True)
+class FSDConfig:
+    """The whole detector."""
+
+    variant: Variant = "full"
+    class_names: tuple[str, ...] = CLASS_NAMES
+    in_channels: int = 4  # x, y, z, intensity
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    grouping: GroupingConfig = field(default_factory=GroupingConfig)
+    sir: SIRConfig = field(default_factory=SIRConfig)
+    correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    test: TestConfig = field(default_factory=TestConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    def with_variant(self, variant: Variant) -> FSDConfig:
+        return replace(self, variant=variant)
+
+
+PAPER = FSDConfig()
+
+CPU = FSDConfig(
+    voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(32, 64)),
+    encoder=EncoderConfig(d_model=64, num_heads=4, num_blocks=2, ffn_dim=128, grouping="flat", flat_group=64),
+    head=HeadConfig(hidden=(64, 64)),
+    grouping=GroupingConfig(max_fg_per_class=4000, max_groups=200, warmup_steps=300, buffer_steps=600),
+    sir=SIRConfig(width=64, head_hidden=128),
+    correction=CorrectionConfig(width=64, num_layers=6, head_hidden=128, max_proposals=150),
+)
+
+TINY = FSDConfig(
+    voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(16, 32)),
+    encoder=EncoderConfig(d_model=32, num_heads=2, num_blocks=1, ffn_dim=64, grouping="bucket"),
+    head=HeadConfig(hidden=(32, 32)),
+    grouping=GroupingConfig(max_fg_per_class=2000, max_groups=100, warmup_steps=20, buffer_steps=20),
+    sir=SIRConfig(width=32, head_hidden=64),
+    correction=CorrectionConfig(width=32, num_layers=2, head_hidden=64, max_proposals=100),
+)
+
+PRESETS: dict[str, FSDConfig] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}
+
+
+def config_to_dict(cfg: FSDConfig) -> dict:
+    """Plain nested dict of a config (for checkpoints)."""
+    from dataclasses import asdict
+
+    return asdict(cfg)
+
+
+def config_from_dict(data: dict) -> FSDConfig:
+    """Rebuild an FSDConfig from config_to_dict output; lists become tuples."""
+    from dataclasses import fields
+
+    def build(cls, values: dict):
+        kwargs = {}
+        for f in fields(cls):
+            if f.name not in values:
+                continue
+            v = values[f.name]
+            sub = _SECTIONS.get(f.name)
+            if sub is not None and cls is FSDConfig:
+                v = build(sub, v)
+            elif isinstance(v, list):
+                v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+            kwargs[f.name] = v
+        return cls(**kwargs)
+
+    return build(FSDConfig, data)
+
+
+_SECTIONS = {
+    "voxel": VoxelConfig,
+    "encoder": EncoderConfig,
+    "head": HeadConfig,
+    "grouping": GroupingConfig,
+    "sir": SIRConfig,
+    "correction": CorrectionConfig,
+    "test": TestConfig,
+    "loss": LossWeights,
+}

@@ -1,0 +1,111 @@
+"""`load_detector` and `Detector.predict`: the API the service and the CLIs build on."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fsd.config import PRESETS, FSDConfig, config_from_dict, config_to_dict
+from fsd.model.fsd import FSD
+from fsd.model.types import FSDOutput, PointBatch
+from fsd.structures import Detections
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+__version__ = "0.1.0"
+
+
+def make_batch(clouds: list[np.ndarray], in_channels: int, device: torch.device | str) -> PointBatch:
+    """Concatenate clouds [N_i, F_i] into a PointBatch with exactly `in_channels` columns.
+
+    Missing channels (e.g. intensity) are zero-filled; extra ones are ignored.
+    """
+    parts, idx = [], []
+    for i, cloud in enumerate(clouds):
+        cloud = np.asarray(cloud, dtype=np.float32)
+        if cloud.ndim != 2 or cloud.shape[1] < 3:
+            raise ValueError(f"cloud {i} must be [N, >=3] (x, y, z, ...), got shape {cloud.shape}")
+        if cloud.shape[1] < in_channels:
+            cloud = np.pad(cloud, ((0, 0), (0, in_channels - cloud.shape[1])))
+        parts.append(cloud[:, :in_channels])
+        idx.append(np.full(len(cloud), i, dtype=np.int64))
+    points = np.concatenate(parts) if parts else np.zeros((0, in_channels), np.float32)
+    batch_idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+    return PointBatch(
+        torch.from_numpy(points).to(device), torch.from_numpy(batch_idx).to(device), len(clouds)
+    )
+
+
+def split_output(out: FSDOutput, batch_size: int, class_names: tuple[str, ...]) -> list[Detections]:
+    """One Detections per sample from a batched FSDOutput."""
+    boxes = out.boxes.float().cpu().numpy()
+    scores = out.scores.float().cpu().numpy()
+    labels = out.labels.cpu().numpy().astype(np.int64)
+    batch = out.det_batch.cpu().numpy()
+    return [
+        Detections(boxes[batch == i], scores[batch == i], labels[batch == i], class_names)
+        for i in range(batch_size)
+    ]
+
+
+class Detector:
+    """A ready, eval-mode FSD with numpy in and `Detections` out."""
+
+    def __init__(self, model: FSD, preset: str, device: str, source: str) -> None:
+        self.model = model.eval()
+        self.cfg: FSDConfig = model.cfg
+        self.preset = preset
+        self.device = str(device)
+        self.source = source
+        self.name = f"fsd-{model.cfg.variant}"
+        self.version = __version__
+        self.class_names = model.cfg.class_names
+
+    @torch.inference_mode()
+    def predict(self, clouds: list[np.ndarray]) -> list[Detections]:
+        """Detections per cloud [N_i, F] float32 (x, y, z, intensity in [0, 1], canonical frame)."""
+        if not clouds:
+            return []
+        batch = make_batch(clouds, self.cfg.in_channels, self.device)
+        return split_output(self.model(batch), len(clouds), self.class_names)
+
+
+def save_checkpoint(path: str | Path, model: FSD, preset: str, extra: dict | None = None) -> None:
+    """Write {"config", "preset", "model", **extra} with torch.save."""
+    payload = {"config": config_to_dict(model.cfg), "preset": preset, "model": model.state_dict()}
+    payload.update(extra or {})
+    torch.save(payload, Path(path))
+
+
+def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD, str, str]:
+    """(model, preset, source) from a checkpoint path or a preset name (its shipped weights if any)."""
+    if path_or_preset in PRESETS:
+        shipped = WEIGHTS_DIR / f"{path_or_preset}.pt"
+        if not shipped.exists():
+            warnings.warn(
+                f"no shipped weights for preset {path_or_preset!r} ({shipped}); using random initialisation",
+                stacklevel=2,
+            )
+            return FSD(PRESETS[path_or_preset]).to(device), path_or_preset, "random-init"
+        path_or_preset = str(shipped)
+    path = Path(path_or_preset)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"checkpoint {path} not found; pass a checkpoint path or a preset name ({', '.join(PRESETS)})"
+        )
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    cfg = config_from_dict(ckpt["config"])
+    model = FSD(cfg).to(device)
+    model.load_state_dict(ckpt["model"])
+    return model, ckpt.get("preset", "custom"), str(path)
+
+
+def load_detector(path_or_preset: str = "cpu", device: str = "cpu", **overrides) -> Detector:
+    """A ready, eval-mode Detector from a checkpoint path or a preset name."""
+    model, preset, source = load_model(path_or_preset, device)
+    if overrides:
+        model.cfg = replace(model.cfg, **overrides)
+    return Detector(model, preset, device, source)

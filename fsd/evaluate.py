@@ -1,0 +1,321 @@
+"""Detection evaluation: per-class 3D / BEV IoU AP, AV2-style centre-distance AP, and FSD's vehicle-length
+breakdown (paper Table 3).
+
+Definitions (all per class, over all frames):
+- IoU AP (``ap_3d``, ``ap_bev`` at IoU 0.25 / 0.5 / 0.7): detections sorted by score; each is greedily matched
+  (in score order, within its frame) to the still unmatched ground truth with the highest IoU >= threshold.
+  A match to a real GT is a TP, no match is an FP. GT with label -1 are *ignored*: a detection matched to one
+  is neither TP nor FP, and ignored GT are not counted in the recall. AP is the area under the precision
+  envelope over all recall points (PASCAL VOC all-point interpolation).
+- Centre AP (``ap_center``) reproduces ``av2.evaluation.detection`` (v0.3.6): per frame and class, each
+  detection is assigned to its nearest GT by **3D** centre distance (av2's code uses tx, ty, tz; no distance
+  gate), only the highest-scoring detection per GT can be a TP and only if the distance is below the
+  threshold; AP is av2's 101-point interpolated precision, averaged over the thresholds 0.5, 1, 2, 4 m.
+  As in av2, a GT is evaluated iff its centre is within 150 m and it has points (when ``Frame.num_points``
+  is known); detections beyond 150 m and after the 100 best per frame and class are not evaluated.
+- Length breakdown: class-agnostic vehicle AP (the union of VEHICLE_CLASSES, labels ignored among vehicles)
+  at 3D IoU 0.5. For the bin [a, b), vehicle GT with length outside the bin are ignored, and unmatched
+  detections whose predicted length is outside the bin are ignored.
+Classes without GT get AP ``None`` (JSON-safe for NaN).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fsd.ops.boxes import bev_iou, iou_3d
+from fsd.structures import CLASS_NAMES, VEHICLE_CLASSES, Detections, Frame
+
+IOU_THRESHOLDS: tuple[float, ...] = (0.25, 0.5, 0.7)
+CENTER_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+#: av2's DetectionCfg defaults.
+AV2_MAX_RANGE_M = 150.0
+AV2_MAX_DETS_PER_CATEGORY = 100
+AV2_RECALL_SAMPLES = 101
+LENGTH_BINS: tuple[tuple[float, float], ...] = ((0.0, 4.0), (4.0, 8.0), (8.0, 12.0), (12.0, math.inf))
+BREAKDOWN_IOU = 0.5
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """Per-detection outcome of one matching pass: scores [D] float64, tp [D] bool, counted [D] bool."""
+
+    scores: np.ndarray
+    tp: np.ndarray
+    counted: np.ndarray
+
+
+def voc_ap(tp: np.ndarray, num_gt: int) -> float:
+    """All-point interpolated AP (PASCAL VOC 2010+): area under the precision envelope.
+
+    tp: [D] bool, detections already sorted by descending score (ignored detections removed);
+    num_gt: number of non-ignored GT. Returns nan when num_gt == 0.
+    """
+    if num_gt == 0:
+        return math.nan
+    if len(tp) == 0:
+        return 0.0
+    tp = np.asarray(tp, dtype=bool)
+    cum_tp = np.cumsum(tp)
+    cum_fp = np.cumsum(~tp)
+    recall = cum_tp / num_gt
+    precision = cum_tp / (cum_tp + cum_fp)
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    step = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
+
+
+def av2_ap(tp: np.ndarray, num_gt: int, num_samples: int = AV2_RECALL_SAMPLES) -> float:
+    """AV2's AP: VOC precision envelope sampled at ``num_samples`` recall points in [0, 1] (np.interp, right=0).
+
+    tp: [D] bool sorted by descending score; num_gt: evaluated GT. Returns nan when num_gt == 0.
+    """
+    if num_gt == 0:
+        return math.nan
+    if len(tp) == 0:
+        return 0.0
+    tp = np.asarray(tp, dtype=bool)
+    cum_tp = np.cumsum(tp)
+    cum_fp = np.cumsum(~tp)
+    precision = cum_tp / (cum_tp + cum_fp + np.finfo(float).eps)
+    recall = cum_tp / num_gt
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    samples = np.linspace(0.0, 1.0, num_samples)
+    return float(np.mean(np.interp(samples, recall, precision, right=0)))
+
+
+def _greedy_match(
+    iou: np.ndarray, scores: np.ndarray, gt_ignored: np.ndarray, det_ignorable: np.ndarray, threshold: float
+) -> _Outcome:
+    """Greedy matching within one frame.
+
+    iou: [D, G] float; scores: [D]; gt_ignored: [G] bool; det_ignorable: [D] bool (an unmatched such
+    detection is ignored instead of being an FP). Each detection, in descending score order, takes the
+    unmatched GT with the highest IoU >= threshold; a match to an ignored GT makes the detection ignored.
+    """
+    num_det = len(scores)
+    order = np.argsort(-scores, kind="stable")
+    tp = np.zeros(num_det, dtype=bool)
+    counted = np.ones(num_det, dtype=bool)
+    taken = np.zeros(iou.shape[1], dtype=bool)
+    for d in order:
+        cand = np.where(taken, -1.0, iou[d]) if iou.shape[1] else iou[d]
+        best = int(np.argmax(cand)) if cand.size else -1
+        if best >= 0 and cand[best] >= threshold:
+            taken[best] = True
+            if gt_ignored[best]:
+                counted[d] = False
+            else:
+                tp[d] = True
+        elif det_ignorable[d]:
+            counted[d] = False
+    return _Outcome(scores.astype(np.float64), tp, counted)
+
+
+def _ap_from_outcomes(outcomes: list[_Outcome], num_gt: int) -> float:
+    if num_gt == 0:
+        return math.nan
+    if not outcomes:
+        return 0.0
+    scores = np.concatenate([o.scores for o in outcomes])
+    tp = np.concatenate([o.tp for o in outcomes])
+    counted = np.concatenate([o.counted for o in outcomes])
+    order = np.argsort(-scores, kind="stable")
+    return voc_ap(tp[order][counted[order]], num_gt)
+
+
+def _pairwise(det_boxes: np.ndarray, gt_boxes: np.ndarray, kind: str) -> np.ndarray:
+    """IoU matrix [D, G] float64 via fsd.ops.boxes."""
+    a = torch.as_tensor(np.asarray(det_boxes, dtype=np.float64)).reshape(-1, 7)
+    b = torch.as_tensor(np.asarray(gt_boxes, dtype=np.float64)).reshape(-1, 7)
+    fn = iou_3d if kind == "3d" else bev_iou
+    return fn(a, b).numpy()
+
+
+def _iou_ap(
+    frames_data: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    kind: str,
+    thresholds: Sequence[float],
+) -> dict[float, float]:
+    """AP per IoU threshold. frames_data: per frame (det_boxes, det_scores, det_ignorable, gt_boxes, gt_ignored)."""
+    num_gt = sum(int((~g_ign).sum()) for *_, g_ign in frames_data)
+    outcomes: dict[float, list[_Outcome]] = {t: [] for t in thresholds}
+    for d_boxes, d_scores, d_ign, g_boxes, g_ign in frames_data:
+        if len(d_boxes) == 0:
+            continue
+        iou = _pairwise(d_boxes, g_boxes, kind)
+        for t in thresholds:
+            outcomes[t].append(_greedy_match(iou, d_scores, g_ign, d_ign, t))
+    return {t: _ap_from_outcomes(outcomes[t], num_gt) for t in thresholds}
+
+
+def _av2_center_ap(
+    frames_data: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    thresholds: Sequence[float] = CENTER_THRESHOLDS_M,
+) -> float:
+    """av2's centre-distance AP for one class. frames_data: per frame (det_boxes, det_scores, gt_boxes, gt_points)."""
+    num_gt = 0
+    all_scores: list[np.ndarray] = []
+    all_tp: list[np.ndarray] = []
+    for d_boxes, d_scores, g_boxes, g_points in frames_data:
+        g_norm = np.linalg.norm(g_boxes[:, :3], axis=1) if len(g_boxes) else np.zeros(0)
+        g_eval = (g_norm < AV2_MAX_RANGE_M) & (g_points > 0)
+        num_gt += int(g_eval.sum())
+        if len(d_boxes) == 0:
+            continue
+        order = np.argsort(-d_scores)  # av2 uses an unstable argsort too
+        d_boxes, d_scores = d_boxes[order], d_scores[order]
+        d_eval = np.linalg.norm(d_boxes[:, :3], axis=1) < AV2_MAX_RANGE_M
+        over = np.nonzero(np.cumsum(d_eval) > AV2_MAX_DETS_PER_CATEGORY)[0]
+        if len(over):
+            d_eval[over[0] :] = False
+        tp = np.zeros((len(d_boxes), len(thresholds)), dtype=bool)
+        dets = d_boxes[d_eval]
+        gts = g_boxes[g_eval]
+        if len(dets) and len(gts):
+            dist = np.linalg.norm(dets[:, None, :3] - gts[None, :, :3], axis=2)  # [D, G]
+            nearest = dist.argmin(axis=1)  # [D]
+            nearest_dist = dist[np.arange(len(dets)), nearest]
+            _, first_det = np.unique(nearest, return_index=True)  # highest-scoring det per GT
+            sub = np.zeros((len(dets), len(thresholds)), dtype=bool)
+            for k, t in enumerate(thresholds):
+                sub[first_det, k] = nearest_dist[first_det] < t
+            tp[d_eval] = sub
+        all_scores.append(d_scores[d_eval])
+        all_tp.append(tp[d_eval])
+    if num_gt == 0:
+        return math.nan
+    if not all_scores or sum(len(s) for s in all_scores) == 0:
+        return 0.0
+    scores = np.concatenate(all_scores)
+    tps = np.concatenate(all_tp)
+    order = np.argsort(-scores, kind="stable")
+    return float(np.mean([av2_ap(tps[order, k], num_gt) for k in range(len(thresholds))]))
+
+
+def _none_if_nan(value: float) -> float | None:
+    return None if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
+
+
+def _key(threshold: float) -> str:
+    return f"{threshold:g}"
+
+
+def evaluate(
+    predictions: Sequence[Detections],
+    frames: Sequence[Frame],
+    class_names: Sequence[str] = CLASS_NAMES,
+) -> dict:
+    """Evaluate detections against labelled frames (all boxes in the same frame, gravity-centre format).
+
+    predictions[i] belongs to frames[i]; their labels index ``class_names``. Returns
+    ``{"num_frames", "classes": {name: {"ap_3d": {"0.25", "0.5", "0.7"}, "ap_bev": {...}, "ap_center",
+    "num_gt"}}, "length_breakdown": {"[0,4)", "[4,8)", "[8,12)", "[12,inf)"}}`` with None for undefined APs.
+    """
+    if len(predictions) != len(frames):
+        raise ValueError(f"{len(predictions)} predictions for {len(frames)} frames")
+    class_names = tuple(class_names)
+    preds = [
+        (
+            np.asarray(p.boxes, np.float64).reshape(-1, 7),
+            np.asarray(p.scores, np.float64),
+            np.asarray(p.labels, np.int64),
+        )
+        for p in predictions
+    ]
+    gts = []
+    for f in frames:
+        g_boxes = np.asarray(f.boxes, np.float64).reshape(-1, 7)
+        g_labels = np.asarray(f.labels, np.int64).reshape(-1)
+        g_points = (
+            np.asarray(f.num_points, np.int64)
+            if f.num_points is not None
+            else np.ones(len(g_boxes), np.int64)
+        )
+        gts.append((g_boxes, g_labels, g_points))
+
+    classes: dict[str, dict] = {}
+    for c, name in enumerate(class_names):
+        iou_data = []
+        center_data = []
+        num_gt = 0
+        for (d_boxes, d_scores, d_labels), (g_boxes, g_labels, g_points) in zip(preds, gts, strict=True):
+            d_sel = d_labels == c
+            g_sel = (g_labels == c) | (g_labels < 0)
+            num_gt += int((g_labels == c).sum())
+            iou_data.append(
+                (
+                    d_boxes[d_sel],
+                    d_scores[d_sel],
+                    np.zeros(int(d_sel.sum()), bool),
+                    g_boxes[g_sel],
+                    g_labels[g_sel] < 0,
+                )
+            )
+            center_data.append(
+                (d_boxes[d_sel], d_scores[d_sel], g_boxes[g_labels == c], g_points[g_labels == c])
+            )
+        ap3d = _iou_ap(iou_data, "3d", IOU_THRESHOLDS)
+        apbev = _iou_ap(iou_data, "bev", IOU_THRESHOLDS)
+        classes[name] = {
+            "ap_3d": {_key(t): _none_if_nan(ap3d[t]) for t in IOU_THRESHOLDS},
+            "ap_bev": {_key(t): _none_if_nan(apbev[t]) for t in IOU_THRESHOLDS},
+            "ap_center": _none_if_nan(_av2_center_ap(center_data)),
+            "num_gt": num_gt,
+        }
+
+    vehicle_ids = np.array([i for i, n in enumerate(class_names) if n in VEHICLE_CLASSES], np.int64)
+    breakdown: dict[str, float | None] = {}
+    for lo, hi in LENGTH_BINS:
+        data = []
+        for (d_boxes, d_scores, d_labels), (g_boxes, g_labels, _) in zip(preds, gts, strict=True):
+            d_sel = np.isin(d_labels, vehicle_ids)
+            g_vehicle = np.isin(g_labels, vehicle_ids)
+            g_sel = g_vehicle | (g_labels < 0)
+            g_len = g_boxes[g_sel, 3]
+            g_in_bin = g_vehicle[g_sel] & (g_len >= lo) & (g_len < hi)
+            d_len = d_boxes[d_sel, 3]
+            d_ignorable = ~((d_len >= lo) & (d_len < hi))
+            data.append((d_boxes[d_sel], d_scores[d_sel], d_ignorable, g_boxes[g_sel], ~g_in_bin))
+        ap = _iou_ap(data, "3d", (BREAKDOWN_IOU,))[BREAKDOWN_IOU]
+        label = f"[{lo:g},{hi:g})" if math.isfinite(hi) else f"[{lo:g},inf)"
+        breakdown[label] = _none_if_nan(ap)
+    return {"num_frames": len(frames), "classes": classes, "length_breakdown": breakdown}
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.2f}"
+
+
+def format_table(result: dict) -> str:
+    """Markdown tables (AP in %) of an ``evaluate`` result: one row per class, then the length breakdown."""
+    thr = [_key(t) for t in IOU_THRESHOLDS]
+    header = ["class", "num_gt"] + [f"3D@{t}" for t in thr] + [f"BEV@{t}" for t in thr] + ["center (AV2)"]
+    lines = [
+        f"Evaluated frames: {result['num_frames']}",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(["---"] * len(header)) + "|",
+    ]
+    for name, entry in result["classes"].items():
+        row = [name, str(entry["num_gt"])]
+        row += [_fmt(entry["ap_3d"][t]) for t in thr] + [_fmt(entry["ap_bev"][t]) for t in thr]
+        row.append(_fmt(entry["ap_center"]))
+        lines.append("| " + " | ".join(row) + " |")
+    bins = list(result["length_breakdown"])
+    lines += [
+        "",
+        f"Vehicle 3D AP@{BREAKDOWN_IOU:g} by GT length (m)",
+        "",
+        "| " + " | ".join(bins) + " |",
+        "|" + "|".join(["---"] * len(bins)) + "|",
+        "| " + " | ".join(_fmt(result["length_breakdown"][b]) for b in bins) + " |",
+    ]
+    return "\n".join(lines) + "\n"

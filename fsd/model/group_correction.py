@@ -1,0 +1,106 @@
+"""Group correction + SIR2 (FSD Sec. 3.4).
+
+The points inside each slightly enlarged proposal form its corrected group, regardless of earlier group
+ids, background points included. SIR2 (6 layers) sees each point's features plus its offsets to the
+proposal's boundaries, and predicts per proposal a residual to the ground truth and an IoU score.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from fsd.config import CorrectionConfig
+from fsd.model.layers import mlp
+from fsd.model.sir import SIR
+from fsd.ops.boxes import points_in_boxes_pairs
+
+GEOMETRY_CHANNELS = 13
+
+
+def _rotate_z(xy: Tensor, angle: Tensor) -> Tensor:
+    """Rotate xy [P, 2] by angle [P] radians counter-clockwise."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], dim=1)
+
+
+def proposal_geometry(xyz: Tensor, boxes: Tensor, enlarge: float) -> Tensor:
+    """Per point-in-proposal geometry [P, 13] for points xyz [P, 3] and their proposals boxes [P, 7].
+
+    Local xyz in the box frame (3), distances to the 6 faces (6), margin flag (inside the enlarged box
+    but outside the box) (1), xyz - box centre in the world frame (3).
+    """
+    d = xyz - boxes[:, :3]  # [P, 3]
+    local = torch.cat([_rotate_z(d[:, :2], -boxes[:, 6]), d[:, 2:3]], dim=1)  # [P, 3]
+    half = boxes[:, 3:6] / 2  # [P, 3]
+    faces = torch.cat([half - local, half + local], dim=1)  # [P, 6]
+    margin = (faces.min(dim=1).values < 0).to(xyz.dtype)[:, None]  # [P, 1]
+    return torch.cat([local, faces, margin, d], dim=1)  # [P, 13]
+
+
+def fold_yaw(angle: Tensor) -> Tensor:
+    """Map a yaw difference to [-pi/2, pi/2): the residual heading is direction-agnostic."""
+    return torch.remainder(angle + torch.pi / 2, torch.pi) - torch.pi / 2
+
+
+def encode_residual(gt: Tensor, rois: Tensor) -> Tensor:
+    """Residual target [R, 7] of ground truth gt [R, 7] in the frame of proposals rois [R, 7]."""
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)[:, None]  # [R, 1]
+    dxy = _rotate_z(gt[:, :2] - rois[:, :2], -rois[:, 6]) / diag  # [R, 2]
+    dz = ((gt[:, 2] - rois[:, 2]) / rois[:, 5])[:, None]
+    dsize = torch.log(gt[:, 3:6].clamp_min(1e-3) / rois[:, 3:6])  # [R, 3]
+    dyaw = fold_yaw(gt[:, 6] - rois[:, 6])[:, None]
+    return torch.cat([dxy, dz, dsize, dyaw], dim=1)
+
+
+def decode_residual(res: Tensor, rois: Tensor) -> Tensor:
+    """Refined boxes [R, 7] from residuals res [R, 7] and proposals rois [R, 7]."""
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)[:, None]
+    xy = rois[:, :2] + _rotate_z(res[:, :2] * diag, rois[:, 6])
+    z = rois[:, 2:3] + res[:, 2:3] * rois[:, 5:6]
+    size = rois[:, 3:6] * torch.exp(res[:, 3:6].clamp(max=3.0))
+    yaw = torch.remainder(rois[:, 6:7] + res[:, 6:7] + torch.pi, 2 * torch.pi) - torch.pi
+    return torch.cat([xy, z, size, yaw], dim=1)
+
+
+class GroupCorrection(nn.Module):
+    """Gather points in enlarged proposals, run SIR2, predict residual [R, 7] and IoU logit [R]."""
+
+    def __init__(self, point_channels: int, feat_channels: int, cfg: CorrectionConfig, gate: str) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.sir = SIR(
+            point_channels + GEOMETRY_CHANNELS,
+            feat_channels,
+            GEOMETRY_CHANNELS,
+            cfg.width,
+            cfg.num_layers,
+            gate,
+        )
+        self.shared = mlp(self.sir.out_channels, (cfg.head_hidden, cfg.head_hidden))
+        self.iou = nn.Linear(cfg.head_hidden, 1)
+        self.res = nn.Linear(cfg.head_hidden, 7)
+        nn.init.zeros_(self.res.weight)
+        nn.init.zeros_(self.res.bias)
+
+    def forward(
+        self,
+        xyz: Tensor,
+        point_raw: Tensor,
+        point_feats: Tensor,
+        batch_idx: Tensor,
+        rois: Tensor,
+        roi_batch: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Returns residual [R, 7], IoU logits [R] and the non-empty mask [R] bool."""
+        enlarged = torch.cat([rois[:, :3], rois[:, 3:6] + self.cfg.enlarge, rois[:, 6:]], dim=1)  # [R, 7]
+        pidx, ridx = points_in_boxes_pairs(
+            xyz, batch_idx, enlarged.detach(), roi_batch, self.cfg.max_points_per_box
+        )  # [Q], [Q]
+        num_rois = len(rois)
+        geom = proposal_geometry(xyz[pidx], rois[ridx].detach(), self.cfg.enlarge) / 10.0  # [Q, 13]
+        raw = torch.cat([point_raw[pidx], geom], dim=1)  # [Q, R0 + 13]
+        _, group_feats = self.sir(raw, point_feats[pidx], geom, ridx, num_rois)  # [R, L*2W]
+        h = self.shared(group_feats)  # [R, H]
+        nonempty = torch.bincount(ridx, minlength=num_rois) > 0  # [R]
+        return self.res(h), self.iou(h).squeeze(1), nonempty

@@ -1,0 +1,123 @@
+"""Instance Point Grouping (FSD Sec. 3.2): class-aware foreground, voted centres, CCL per sample.
+
+For each class: foreground points by score (training: top-k warm-up, then threshold plus a decaying
+buffer, as the official code), voted centres = xyz + the class's decoded offset, votes pre-voxelized
+into the class's BEV cell (cells with too few votes are discarded), connected components of the cell
+means under the class's link distance, per sample. A group key is (class, sample, component): a group
+never spans two samples. Caps bound the foreground points per class per frame and groups per frame.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from fsd.config import GroupingConfig
+from fsd.model.types import Groups
+from fsd.ops.ccl import connected_components
+from fsd.ops.segment import segment_count, segment_mean, unique_ids
+
+
+def rank_within(keys: Tensor, scores: Tensor) -> Tensor:
+    """Rank [N] of each element by descending score among elements with the same key [N]."""
+    if len(keys) == 0:
+        return keys.clone()
+    order = torch.argsort(scores, descending=True, stable=True)
+    order = order[torch.argsort(keys[order], stable=True)]  # [N] by key, then score desc
+    sorted_keys = keys[order]
+    _, run, counts = torch.unique_consecutive(sorted_keys, return_inverse=True, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts
+    rank_sorted = torch.arange(len(keys), device=keys.device) - starts[run]
+    rank = torch.empty_like(rank_sorted)
+    rank[order] = rank_sorted
+    return rank
+
+
+def foreground_mask(
+    scores: Tensor, batch_idx: Tensor, cls: int, cfg: GroupingConfig, step: int | None
+) -> Tensor:
+    """Foreground points of one class [N] bool from sigmoid scores [N]."""
+    if step is not None and step < cfg.warmup_steps:
+        k = min(cfg.warmup_topk[cls], len(scores))
+        mask = torch.zeros_like(scores, dtype=torch.bool)
+        mask[torch.topk(scores, k).indices] = True
+    else:
+        buffer = 0.0
+        if step is not None and cfg.buffer_steps > 0:
+            buffer = cfg.buffer * max(0.0, 1.0 - (step - cfg.warmup_steps) / cfg.buffer_steps)
+        mask = scores > cfg.score_thresh[cls] + buffer
+    return mask & (rank_within(batch_idx, torch.where(mask, scores, -1.0)) < cfg.max_fg_per_class)
+
+
+def group_class_points(
+    voted: Tensor, batch_idx: Tensor, cell: float, link: float, min_votes: int
+) -> tuple[Tensor, Tensor, int]:
+    """Cluster the votes of one class: keep mask [P] bool, component id [P_kept] int64, count."""
+    device = voted.device
+    cxy = torch.floor(voted[:, :2] / cell).long() + (1 << 20)  # [P, 2], non-negative
+    cell_key = (batch_idx << 44) + (cxy[:, 0] << 22) + cxy[:, 1]  # [P]
+    cell_id, num_cells, _ = unique_ids(cell_key)
+    count = segment_count(cell_id, num_cells)  # [Ccell]
+    keep = count[cell_id] >= min_votes  # [P]
+    if not bool(keep.any()):
+        keep = torch.ones_like(keep)
+    cell_id, num_cells, _ = unique_ids(cell_key[keep])
+    cell_xy = segment_mean(voted[keep][:, :2], cell_id, num_cells)  # [Ccell, 2]
+    cell_batch = torch.zeros(num_cells, dtype=torch.long, device=device)
+    cell_batch[cell_id] = batch_idx[keep]
+    comp, num_comp = connected_components(cell_xy, cell_batch, link)  # [Ccell]
+    return keep, comp[cell_id], num_comp
+
+
+def group_points(
+    xyz: Tensor,
+    batch_idx: Tensor,
+    seg_logits: Tensor,
+    offsets: Tensor,
+    cfg: GroupingConfig,
+    step: int | None,
+) -> Groups:
+    """Class-aware groups from points xyz [N, 3], seg_logits [N, K], decoded offsets [N, K, 3]."""
+    device = xyz.device
+    scores = seg_logits.detach().sigmoid()  # [N, K]
+    offsets = offsets.detach()
+    idx_parts, comp_parts, cls_parts, voted_parts = [], [], [], []
+    comp_offset = 0
+    for c in range(seg_logits.shape[1]):
+        fg = torch.nonzero(foreground_mask(scores[:, c], batch_idx, c, cfg, step)).flatten()  # [P_c]
+        if len(fg) == 0:
+            continue
+        voted = xyz[fg] + offsets[fg, c]  # [P_c, 3]
+        keep, comp, num_comp = group_class_points(
+            voted, batch_idx[fg], cfg.cluster_cell[c], cfg.link_dist[c], cfg.min_votes_per_cell
+        )
+        idx_parts.append(fg[keep])
+        voted_parts.append(voted[keep])
+        comp_parts.append(comp + comp_offset)
+        cls_parts.append(torch.full((num_comp,), c, dtype=torch.long, device=device))
+        comp_offset += num_comp
+    if not idx_parts:
+        return _empty_groups(xyz)
+    point_idx = torch.cat(idx_parts)  # [P]
+    point_to_group = torch.cat(comp_parts)  # [P]
+    voted = torch.cat(voted_parts)  # [P, 3]
+    group_class = torch.cat(cls_parts)  # [G]
+    num_groups = comp_offset
+    group_batch = torch.zeros(num_groups, dtype=torch.long, device=device)
+    group_batch[point_to_group] = batch_idx[point_idx]
+    size = segment_count(point_to_group, num_groups)  # [G]
+    keep_group = rank_within(group_batch, size.float()) < cfg.max_groups  # [G]
+    if not bool(keep_group.all()):
+        new_id = torch.cumsum(keep_group.long(), 0) - 1  # [G]
+        keep_point = keep_group[point_to_group]
+        point_idx, voted = point_idx[keep_point], voted[keep_point]
+        point_to_group = new_id[point_to_group[keep_point]]
+        group_class, group_batch = group_class[keep_group], group_batch[keep_group]
+        num_groups = int(keep_group.sum())
+    center = segment_mean(voted, point_to_group, num_groups)  # [G, 3]
+    return Groups(point_idx, point_to_group, voted, num_groups, group_class, group_batch, center)
+
+
+def _empty_groups(xyz: Tensor) -> Groups:
+    long0 = torch.zeros(0, dtype=torch.long, device=xyz.device)
+    return Groups(long0, long0, xyz.new_zeros(0, 3), 0, long0, long0, xyz.new_zeros(0, 3))

@@ -1,0 +1,46 @@
+"""Point segmentation and centre voting head (FSD Sec. 3.2).
+
+Point features are the voxel feature of each point's voxel concatenated with the point's offset to the
+voxel centre. The head predicts per-class logits and, per class, a 3-D offset to the box's gravity
+centre in sign(d)*sqrt(|d|) encoding (decoded as v*|v|).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from fsd.model.layers import mlp
+
+
+def encode_vote(offset: Tensor) -> Tensor:
+    """sign(d) * sqrt(|d|) of offsets [..., 3] in metres."""
+    return torch.sign(offset) * torch.sqrt(offset.abs())
+
+
+def decode_vote(code: Tensor) -> Tensor:
+    """Inverse of encode_vote: v * |v| (metres)."""
+    return code * code.abs()
+
+
+class SegVoteHead(nn.Module):
+    """MLP -> seg_logits [N, K] and vote codes [N, K, 3]."""
+
+    def __init__(self, in_channels: int, hidden: tuple[int, ...], num_classes: int) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.mlp = mlp(in_channels, hidden)
+        self.seg = nn.Linear(self.mlp.out_channels, num_classes)
+        self.vote = nn.Linear(self.mlp.out_channels, 3 * num_classes)
+        nn.init.normal_(self.seg.weight, std=0.01)
+        nn.init.constant_(self.seg.bias, -math.log((1 - 0.01) / 0.01))  # foreground prior 0.01
+        nn.init.normal_(self.vote.weight, std=0.01)
+        nn.init.zeros_(self.vote.bias)
+
+    def forward(self, point_feats: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.mlp(point_feats)  # [N, H]
+        seg_logits = self.seg(h)  # [N, K]
+        vote_codes = self.vote(h).view(-1, self.num_classes, 3)  # [N, K, 3]
+        return seg_logits, vote_codes

@@ -1,0 +1,81 @@
+"""Sparse Instance Recognition (FSD Sec. 3.3, Eq. 1-2): dynamic pooling and broadcast over groups.
+
+    F'_l    = LinNormAct(CAT(F_l, X - p_avg(X', I)[I]))
+    F_{l+1} = LinNormAct(CAT(F'_l, p_max(F'_l, I)[I]))
+
+X are point coordinates, X' the voted centres, I the point-to-group index. Every layer returns the
+points' new features and its group features [p_max(F'_l), p_max(F_{l+1})]; the layers' group features
+are concatenated. `gate="multiplicative"` is the official code's variant: the relative offset passes a
+small MLP whose output multiplies the input features instead of being concatenated.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from fsd.model.layers import LinNormAct, mlp
+from fsd.ops.segment import broadcast, segment_max
+
+
+class SIRLayer(nn.Module):
+    """One SIR layer: point features [P, C_in] + relative geometry [P, R] -> [P, W], group feats [G, 2W]."""
+
+    def __init__(
+        self, in_channels: int, rel_channels: int, width: int, gate: Literal["concat", "multiplicative"]
+    ) -> None:
+        super().__init__()
+        self.gate = gate
+        if gate == "concat":
+            self.lin1 = LinNormAct(in_channels + rel_channels, width, act="gelu")
+        else:
+            self.rel_mlp = nn.Sequential(mlp(rel_channels, (16, 32), act="gelu"), LinNormAct(32, in_channels))
+            self.lin1 = LinNormAct(in_channels, width, act="gelu")
+        self.lin2 = LinNormAct(2 * width, width, act="gelu")
+        self.out_channels = width
+        self.group_channels = 2 * width
+
+    def forward(self, feats: Tensor, rel: Tensor, ids: Tensor, num_groups: int) -> tuple[Tensor, Tensor]:
+        if self.gate == "concat":
+            h1 = self.lin1(torch.cat([feats, rel], dim=1))  # [P, W]  F'_l
+        else:
+            h1 = self.lin1(feats * self.rel_mlp(rel))  # [P, W]
+        g1 = segment_max(h1, ids, num_groups)  # [G, W]
+        h2 = self.lin2(torch.cat([h1, broadcast(g1, ids)], dim=1))  # [P, W]  F_{l+1}
+        g2 = segment_max(h2, ids, num_groups)  # [G, W]
+        return h2, torch.cat([g1, g2], dim=1)  # [P, W], [G, 2W]
+
+
+class SIR(nn.Module):
+    """A stack of SIR layers. Each layer sees the raw point channels plus the previous features."""
+
+    def __init__(
+        self,
+        point_channels: int,
+        feat_channels: int,
+        rel_channels: int,
+        width: int,
+        num_layers: int,
+        gate: Literal["concat", "multiplicative"],
+    ) -> None:
+        super().__init__()
+        layers = []
+        in_ch = point_channels + feat_channels
+        for _ in range(num_layers):
+            layers.append(SIRLayer(in_ch, rel_channels, width, gate))
+            in_ch = point_channels + width
+        self.layers = nn.ModuleList(layers)
+        self.out_channels = sum(layer.group_channels for layer in layers)
+        self.point_out_channels = width
+
+    def forward(
+        self, point_raw: Tensor, feats: Tensor, rel: Tensor, ids: Tensor, num_groups: int
+    ) -> tuple[Tensor, Tensor]:
+        """point_raw [P, R0], feats [P, C], rel [P, R], ids [P] -> point feats [P, W], group feats [G, L*2W]."""
+        group_feats = []
+        for layer in self.layers:
+            feats, g = layer(torch.cat([point_raw, feats], dim=1), rel, ids, num_groups)
+            group_feats.append(g)
+        return feats, torch.cat(group_feats, dim=1)

@@ -1,0 +1,376 @@
+"""Box geometry: corners, points-in-boxes, rotated IoU and NMS (FSD Sec. 3.4 group correction, Sec. 4 NMS).
+
+Boxes are ``(x, y, z, l, w, h, yaw)`` [M, 7]: gravity centre, ``l`` along the heading, yaw counter-
+clockwise from +x. Points-in-box tests are inclusive (``|dx| <= l/2`` etc. in the box frame), which
+reproduces the point counts stored with KITTI / AV2 labels. Geometry is computed in float64 and the
+results are cast back to the input dtype; the device always comes from the inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+#: Boxes per chunk in the dense points-in-boxes mask.
+MASK_BOX_CHUNK = 64
+#: Candidate (point, box) or (box, box) pairs processed at once.
+PAIR_CHUNK = 1 << 20
+
+
+def box_corners_bev(boxes: Tensor) -> Tensor:
+    """BEV corners of boxes [M, 7]: [M, 4, 2] counter-clockwise (front-left, rear-left, rear-right, front-right)."""
+    half_l = boxes[:, 3:4] / 2  # [M, 1]
+    half_w = boxes[:, 4:5] / 2
+    local_x = torch.cat([half_l, -half_l, -half_l, half_l], dim=1)  # [M, 4]
+    local_y = torch.cat([half_w, half_w, -half_w, -half_w], dim=1)  # [M, 4]
+    cos = torch.cos(boxes[:, 6:7])
+    sin = torch.sin(boxes[:, 6:7])
+    x = boxes[:, 0:1] + local_x * cos - local_y * sin
+    y = boxes[:, 1:2] + local_x * sin + local_y * cos
+    return torch.stack([x, y], dim=2)  # [M, 4, 2]
+
+
+def box_corners_3d(boxes: Tensor) -> Tensor:
+    """3D corners of boxes [M, 7]: [M, 8, 3]; 0-3 bottom face (CCW seen from above), 4-7 top face."""
+    bev = box_corners_bev(boxes)  # [M, 4, 2]
+    z_lo = (boxes[:, 2:3] - boxes[:, 5:6] / 2).expand(-1, 4)  # [M, 4]
+    z_hi = (boxes[:, 2:3] + boxes[:, 5:6] / 2).expand(-1, 4)
+    bottom = torch.cat([bev, z_lo[..., None]], dim=2)  # [M, 4, 3]
+    top = torch.cat([bev, z_hi[..., None]], dim=2)
+    return torch.cat([bottom, top], dim=1)  # [M, 8, 3]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Points in boxes
+
+
+def _inside(points: Tensor, boxes: Tensor) -> Tensor:
+    """Inclusive point-in-box test of aligned rows. points: [P, 3], boxes: [P, 7] (float64); returns [P] bool."""
+    d = points - boxes[:, :3]  # [P, 3]
+    cos = torch.cos(boxes[:, 6])
+    sin = torch.sin(boxes[:, 6])
+    local_x = d[:, 0] * cos + d[:, 1] * sin
+    local_y = -d[:, 0] * sin + d[:, 1] * cos
+    return (
+        (local_x.abs() <= boxes[:, 3] / 2)
+        & (local_y.abs() <= boxes[:, 4] / 2)
+        & (d[:, 2].abs() <= boxes[:, 5] / 2)
+    )
+
+
+def points_in_boxes_mask(points: Tensor, boxes: Tensor) -> Tensor:
+    """Dense membership: [N, M] bool, True where point n lies in box m (inclusive). points: [N, 3+]."""
+    pts = points[:, :3].to(torch.float64)  # [N, 3]
+    bx = boxes.to(torch.float64)  # [M, 7]
+    num_points, num_boxes = pts.shape[0], bx.shape[0]
+    out = torch.zeros((num_points, num_boxes), dtype=torch.bool, device=points.device)  # [N, M]
+    for first in range(0, num_boxes, MASK_BOX_CHUNK):
+        chunk = bx[first : first + MASK_BOX_CHUNK]  # [m, 7]
+        m = chunk.shape[0]
+        p = pts[:, None, :].expand(-1, m, -1).reshape(-1, 3)  # [N m, 3]
+        b = chunk[None].expand(num_points, -1, -1).reshape(-1, 7)  # [N m, 7]
+        out[:, first : first + m] = _inside(p, b).view(num_points, m)
+    return out
+
+
+def points_in_boxes_pairs(
+    points: Tensor,
+    point_batch: Tensor,
+    boxes: Tensor,
+    box_batch: Tensor,
+    max_points_per_box: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Sparse membership: every (point, box) pair with the point inside the box and the same batch index.
+
+    points: [N, 3+] metres; point_batch: [N] int64; boxes: [M, 7]; box_batch: [M] int64.
+    Returns (point_idx [P] int64, box_idx [P] int64) sorted by box, then point. With max_points_per_box,
+    only the first that many points (by index) of each box are kept. Never allocates N x M: points are
+    sorted by (batch, x-cell, y) and each box searches the y-interval of its circumscribed circle in the
+    x-cells it overlaps. Host syncs: candidate counts (for chunking).
+    """
+    device = points.device
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    num_points, num_boxes = points.shape[0], boxes.shape[0]
+    if num_points == 0 or num_boxes == 0:
+        return empty, empty.clone()
+    pts = points[:, :3].to(torch.float64)  # [N, 3]
+    bx = boxes.to(torch.float64)  # [M, 7]
+    point_batch = point_batch.to(torch.int64)
+    box_batch = box_batch.to(torch.int64)
+    radius = 0.5 * torch.sqrt(bx[:, 3] ** 2 + bx[:, 4] ** 2) + 1e-6  # [M] circumscribed circle (+ margin)
+    cell = max(float(2 * radius.median()), 1e-3)  # x-cell width (metres)
+    x0 = float(pts[:, 0].min())
+    y0 = float(pts[:, 1].min())
+    y_span = float(pts[:, 1].max()) - y0 + 1.0
+    x_cells = int((float(pts[:, 0].max()) - x0) // cell) + 1
+    ix = torch.floor((pts[:, 0] - x0) / cell).to(torch.int64)  # [N]
+    # One float64 key: (batch, x-cell) major, y minor; y_span keeps the rows apart.
+    row = point_batch * x_cells + ix  # [N]
+    key = row.to(torch.float64) * y_span + (pts[:, 1] - y0)  # [N]
+    sorted_key, order = torch.sort(key)
+
+    # For each box, the x-cells its circle overlaps (clamped to the occupied range).
+    ix_lo = torch.floor((bx[:, 0] - radius - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
+    ix_hi = torch.floor((bx[:, 0] + radius - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
+    outside_x = (bx[:, 0] + radius < x0) | (bx[:, 0] - radius - x0 >= x_cells * cell)  # [M]
+    n_cells = torch.where(outside_x, 0, ix_hi - ix_lo + 1)  # [M]
+    q_box = torch.repeat_interleave(torch.arange(num_boxes, device=device), n_cells)  # [Q] box per query
+    q_first = torch.cumsum(n_cells, 0) - n_cells  # [M]
+    q_cell = (
+        ix_lo.index_select(0, q_box)
+        + torch.arange(q_box.shape[0], device=device)
+        - q_first.index_select(0, q_box)
+    )  # [Q]
+    q_row = (box_batch.index_select(0, q_box) * x_cells + q_cell).to(torch.float64)  # [Q]
+    q_y = bx.index_select(0, q_box)[:, 1] - y0  # [Q]
+    q_r = radius.index_select(0, q_box)  # [Q]
+    lo_key = q_row * y_span + (q_y - q_r).clamp(min=0.0)
+    hi_key = q_row * y_span + (q_y + q_r).clamp(max=y_span - 0.5)
+    start = torch.searchsorted(sorted_key, lo_key, side="left")  # [Q]
+    stop = torch.searchsorted(sorted_key, hi_key, side="right")  # [Q]
+    count = (stop - start).clamp_(min=0)  # [Q]
+
+    point_parts: list[Tensor] = []
+    box_parts: list[Tensor] = []
+    cum = torch.cumsum(count, 0)
+    num_q = count.shape[0]
+    first = 0
+    while first < num_q:
+        base = int(cum[first - 1]) if first > 0 else 0
+        last = max(int(torch.searchsorted(cum, base + PAIR_CHUNK, side="right")), first + 1)
+        cnt = count[first:last]
+        n_pairs = int(cnt.sum())
+        if n_pairs > 0:
+            local_q = torch.repeat_interleave(torch.arange(first, last, device=device), cnt)  # [P]
+            seg_start = torch.cumsum(cnt, 0) - cnt
+            within = torch.arange(n_pairs, device=device) - torch.repeat_interleave(seg_start, cnt)  # [P]
+            cand_point = order.index_select(0, start.index_select(0, local_q) + within)  # [P]
+            cand_box = q_box.index_select(0, local_q)  # [P]
+            keep = _inside(pts.index_select(0, cand_point), bx.index_select(0, cand_box))
+            keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
+            point_parts.append(cand_point[keep])
+            box_parts.append(cand_box[keep])
+        first = last
+    if not point_parts:
+        return empty, empty.clone()
+    point_idx = torch.cat(point_parts)
+    box_idx = torch.cat(box_parts)
+    perm = torch.argsort(box_idx * num_points + point_idx)
+    point_idx = point_idx.index_select(0, perm)
+    box_idx = box_idx.index_select(0, perm)
+    if max_points_per_box is not None:
+        per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
+        box_start = torch.cumsum(per_box, 0) - per_box  # [M]
+        rank = torch.arange(box_idx.shape[0], device=device) - box_start.index_select(0, box_idx)
+        keep = rank < int(max_points_per_box)
+        point_idx, box_idx = point_idx[keep], box_idx[keep]
+    return point_idx, box_idx
+
+
+def points_in_boxes(points: Tensor, boxes: Tensor) -> Tensor:
+    """Index of the first (lowest-index) box that contains each point, else -1. points: [N, 3+]; returns [N] int64."""
+    num_points, num_boxes = points.shape[0], boxes.shape[0]
+    zeros_p = torch.zeros(num_points, dtype=torch.int64, device=points.device)
+    zeros_b = torch.zeros(num_boxes, dtype=torch.int64, device=points.device)
+    point_idx, box_idx = points_in_boxes_pairs(points, zeros_p, boxes, zeros_b)
+    first = torch.full((num_points,), num_boxes, dtype=torch.int64, device=points.device)  # [N]
+    first.scatter_reduce_(0, point_idx, box_idx, reduce="amin", include_self=True)
+    return torch.where(first == num_boxes, -1, first)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rotated IoU
+
+
+def _clip_polygon(poly: Tensor, count: Tensor, edge_start: Tensor, edge_dir: Tensor) -> tuple[Tensor, Tensor]:
+    """One Sutherland-Hodgman step: keep the part of each polygon left of (inside) a directed edge.
+
+    poly: [P, K, 2] vertices (first count[p] valid); count: [P] int64; edge_start, edge_dir: [P, 2].
+    Returns the clipped polygons [P, 2K, 2] (compacted to the front) and their vertex counts [P].
+    """
+    num, k, _ = poly.shape
+    idx = torch.arange(k, device=poly.device)
+    valid = idx[None, :] < count[:, None]  # [P, K]
+    nxt_idx = torch.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)  # [P, K]
+    nxt = torch.gather(poly, 1, nxt_idx[..., None].expand(-1, -1, 2))  # [P, K, 2]
+
+    def side(p: Tensor) -> Tensor:
+        rel = p - edge_start[:, None, :]
+        return edge_dir[:, None, 0] * rel[..., 1] - edge_dir[:, None, 1] * rel[..., 0]  # [P, K]
+
+    s_cur = side(poly)
+    s_nxt = side(nxt)
+    in_cur = s_cur >= 0
+    # Strict sign change only: a vertex on the line is emitted once (as itself), never duplicated.
+    crossing = (((s_cur > 0) & (s_nxt < 0)) | ((s_cur < 0) & (s_nxt > 0))) & valid
+    denom = torch.where(crossing, s_cur - s_nxt, torch.ones_like(s_cur))
+    t = (s_cur / denom)[..., None]
+    hit = poly + t * (nxt - poly)  # [P, K, 2]
+    cand = torch.stack([poly, hit], dim=2).reshape(num, 2 * k, 2)  # [P, 2K, 2]
+    keep = torch.stack([in_cur & valid, crossing], dim=2).reshape(num, 2 * k)  # [P, 2K]
+    # Stable compaction: kept vertices first, in their original cyclic order.
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)  # [P, 2K]
+    out = torch.gather(cand, 1, order[..., None].expand(-1, -1, 2))
+    return out, keep.sum(dim=1)
+
+
+def _polygon_area(poly: Tensor, count: Tensor) -> Tensor:
+    """Shoelace area of polygons [P, K, 2] with count[p] valid vertices; returns [P] (>= 0 for CCW)."""
+    k = poly.shape[1]
+    idx = torch.arange(k, device=poly.device)
+    valid = idx[None, :] < count[:, None]
+    nxt_idx = torch.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)
+    nxt = torch.gather(poly, 1, nxt_idx[..., None].expand(-1, -1, 2))
+    cross = poly[..., 0] * nxt[..., 1] - poly[..., 1] * nxt[..., 0]  # [P, K]
+    return 0.5 * torch.where(valid, cross, torch.zeros_like(cross)).sum(dim=1)
+
+
+def _bev_intersection_aligned(a: Tensor, b: Tensor) -> Tensor:
+    """BEV intersection area of aligned box rows a, b: [P, 7] float64; returns [P]."""
+    out = []
+    for first in range(0, a.shape[0], PAIR_CHUNK // 8):
+        ca = box_corners_bev(a[first : first + PAIR_CHUNK // 8])  # [p, 4, 2]
+        cb = box_corners_bev(b[first : first + PAIR_CHUNK // 8])  # [p, 4, 2]
+        poly = ca
+        count = torch.full((ca.shape[0],), 4, dtype=torch.int64, device=a.device)
+        for e in range(4):
+            start = cb[:, e]
+            direction = cb[:, (e + 1) % 4] - start
+            poly, count = _clip_polygon(poly, count, start, direction)
+            poly = poly[:, :16]  # a quad clipped by 4 half-planes has <= 8 vertices; 16 leaves slack
+        out.append(_polygon_area(poly, count).clamp_(min=0.0))
+    if not out:
+        return a.new_zeros(0)
+    return torch.cat(out)
+
+
+def _z_overlap(a: Tensor, b: Tensor) -> Tensor:
+    lo = torch.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2)
+    hi = torch.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
+    return (hi - lo).clamp(min=0.0)
+
+
+def _iou_aligned(a: Tensor, b: Tensor, mode: str) -> Tensor:
+    inter = _bev_intersection_aligned(a, b)  # [P]
+    if mode == "bev":
+        area_a = a[:, 3] * a[:, 4]
+        area_b = b[:, 3] * b[:, 4]
+    else:
+        inter = inter * _z_overlap(a, b)
+        area_a = a[:, 3] * a[:, 4] * a[:, 5]
+        area_b = b[:, 3] * b[:, 4] * b[:, 5]
+    union = area_a + area_b - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(union))
+
+
+def bev_iou_aligned(a: Tensor, b: Tensor) -> Tensor:
+    """Rotated BEV IoU of row-aligned boxes a, b: [M, 7]; returns [M] in a's dtype."""
+    return _iou_aligned(a.to(torch.float64), b.to(torch.float64), "bev").to(a.dtype)
+
+
+def iou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
+    """3D IoU (BEV intersection x z overlap) of row-aligned boxes a, b: [M, 7]; returns [M]."""
+    return _iou_aligned(a.to(torch.float64), b.to(torch.float64), "3d").to(a.dtype)
+
+
+def _overlap_candidates(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """(i, j) pairs whose circumscribed BEV circles overlap. a: [M, 7], b: [K, 7] float64."""
+    ra = 0.5 * torch.sqrt(a[:, 3] ** 2 + a[:, 4] ** 2)  # [M]
+    rb = 0.5 * torch.sqrt(b[:, 3] ** 2 + b[:, 4] ** 2)  # [K]
+    rows_i, rows_j = [], []
+    step = max(1, PAIR_CHUNK // max(1, b.shape[0]))
+    for first in range(0, a.shape[0], step):
+        ca = a[first : first + step]
+        dist = torch.cdist(ca[:, :2], b[:, :2], compute_mode="donot_use_mm_for_euclid_dist")  # [m, K]
+        near = dist <= (ra[first : first + step, None] + rb[None, :]) * (1 + 1e-6) + 1e-6
+        i, j = torch.nonzero(near, as_tuple=True)
+        rows_i.append(i + first)
+        rows_j.append(j)
+    if not rows_i:
+        empty = torch.zeros(0, dtype=torch.int64, device=a.device)
+        return empty, empty.clone()
+    return torch.cat(rows_i), torch.cat(rows_j)
+
+
+def _iou_matrix(a: Tensor, b: Tensor, mode: str) -> Tensor:
+    a64 = a.to(torch.float64)
+    b64 = b.to(torch.float64)
+    out = a64.new_zeros((a.shape[0], b.shape[0]))  # [M, K]
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return out.to(a.dtype)
+    i, j = _overlap_candidates(a64, b64)
+    if i.numel():
+        out[i, j] = _iou_aligned(a64.index_select(0, i), b64.index_select(0, j), mode)
+    return out.to(a.dtype)
+
+
+def bev_iou(a: Tensor, b: Tensor) -> Tensor:
+    """Rotated BEV IoU matrix of boxes a: [M, 7] and b: [K, 7]; returns [M, K] in a's dtype.
+
+    Only pairs whose circumscribed circles overlap are clipped (Sutherland-Hodgman); the rest are 0.
+    """
+    return _iou_matrix(a, b, "bev")
+
+
+def iou_3d(a: Tensor, b: Tensor) -> Tensor:
+    """3D IoU matrix (BEV intersection area x z overlap / union volume); a: [M, 7], b: [K, 7] -> [M, K]."""
+    return _iou_matrix(a, b, "3d")
+
+
+# ---------------------------------------------------------------------------------------------------
+# NMS
+
+
+def _greedy_nms(boxes: Tensor, scores: Tensor, same_group: Tensor | None, iou_threshold: float, max_out):
+    num = boxes.shape[0]
+    device = boxes.device
+    if num == 0:
+        return torch.zeros(0, dtype=torch.int64, device=device)
+    order = torch.sort(scores, descending=True, stable=True).indices  # [M]
+    sb = boxes.index_select(0, order).to(torch.float64)  # [M, 7] in score order
+    i, j = _overlap_candidates(sb, sb)
+    upper = i < j
+    i, j = i[upper], j[upper]
+    if same_group is not None:
+        g = same_group.index_select(0, order)
+        same = g.index_select(0, i) == g.index_select(0, j)
+        i, j = i[same], j[same]
+    iou = _iou_aligned(sb.index_select(0, i), sb.index_select(0, j), "bev")
+    over = iou > iou_threshold
+    i_cpu = i[over].cpu().numpy()
+    j_cpu = j[over].cpu().numpy()
+    suppress = np.zeros((num, num), dtype=bool)  # [M, M] in score order; row suppresses column
+    suppress[i_cpu, j_cpu] = True
+    removed = np.zeros(num, dtype=bool)
+    keep = []
+    limit = num if max_out is None else int(max_out)
+    for k in range(num):
+        if len(keep) >= limit:
+            break
+        if removed[k]:
+            continue
+        keep.append(k)
+        removed |= suppress[k]
+    kept = torch.as_tensor(keep, dtype=torch.int64).to(device)
+    return order.index_select(0, kept)
+
+
+def nms_bev(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out: int | None = None) -> Tensor:
+    """Greedy rotated-BEV non-maximum suppression.
+
+    boxes: [M, 7]; scores: [M]; a box is suppressed by a kept, higher-scoring box when their BEV IoU
+    > iou_threshold. Returns kept indices [K] int64 in descending score order (ties by index).
+    Host sync: the greedy loop runs on the CPU over the sparse IoU > threshold pairs.
+    """
+    return _greedy_nms(boxes, scores, None, iou_threshold, max_out)
+
+
+def batched_nms_bev(
+    boxes: Tensor, scores: Tensor, group_ids: Tensor, iou_threshold: float, max_out: int | None = None
+) -> Tensor:
+    """Greedy rotated-BEV NMS where boxes of different groups (e.g. classes) never suppress each other.
+
+    boxes: [M, 7]; scores: [M]; group_ids: [M] int64. Returns kept indices [K] in descending score order.
+    """
+    return _greedy_nms(boxes, scores, group_ids, iou_threshold, max_out)

@@ -1,0 +1,118 @@
+"""Window partition and token grouping for SST-style sparse regional attention (SST, used by FSD Sec. 3.1).
+
+Non-empty voxels are assigned to BEV windows (optionally shifted by half a window). Attention runs
+inside groups of tokens: either one padded bucket per window (token-count buckets with key-padding
+masks, as SST) or equal-size "flat" groups cut from the window-sorted sequence of each sample.
+Every group belongs to one sample, so a frame's result does not depend on the rest of the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class WindowPartition:
+    """window_key [V] int64 (sample-aware window id); in_window_xy [V, 2] int64 voxel offset in the window."""
+
+    window_key: Tensor
+    in_window_xy: Tensor
+
+
+@dataclass(frozen=True)
+class TokenGroups:
+    """Attention groups over V tokens.
+
+    index: [G, L] int64 token index, padding entries point at V (an extra zero row);
+    valid_mask: [G, L] bool, True for real tokens. Each real token appears in exactly one group.
+    """
+
+    index: Tensor
+    valid_mask: Tensor
+
+
+def window_partition(voxel_coords: Tensor, window: tuple[int, int], shifted: bool) -> WindowPartition:
+    """Assign voxels [V, 4] (batch, ix, iy, iz) int64 to BEV windows of `window` voxels."""
+    wx, wy = window
+    sx, sy = (wx // 2, wy // 2) if shifted else (0, 0)
+    gx = voxel_coords[:, 1] + sx  # [V]
+    gy = voxel_coords[:, 2] + sy  # [V]
+    win_x = torch.div(gx, wx, rounding_mode="floor")
+    win_y = torch.div(gy, wy, rounding_mode="floor")
+    key = (voxel_coords[:, 0] << 40) + (win_x << 20) + win_y  # [V] (grid < 2^20 windows per axis)
+    in_xy = torch.stack([gx - win_x * wx, gy - win_y * wy], dim=1)  # [V, 2]
+    return WindowPartition(window_key=key, in_window_xy=in_xy)
+
+
+def _rank_in_run(sorted_keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """For sorted keys [V]: run id [V], rank inside the run [V], run lengths [R]."""
+    _, run_id, counts = torch.unique_consecutive(sorted_keys, return_inverse=True, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts  # [R]
+    rank = torch.arange(len(sorted_keys), device=sorted_keys.device) - starts[run_id]  # [V]
+    return run_id, rank, counts
+
+
+def bucket_groups(partition: WindowPartition, buckets: tuple[int, ...]) -> list[TokenGroups]:
+    """One padded group per window, batched by token-count bucket; windows above max(buckets) are split.
+
+    Returns one TokenGroups per non-empty bucket, in bucket order. Nothing is dropped.
+    """
+    key = partition.window_key
+    num_tokens = len(key)
+    device = key.device
+    if num_tokens == 0:
+        return []
+    order = torch.argsort(key, stable=True)  # [V]
+    run_id, rank, counts = _rank_in_run(key[order])
+    max_len = buckets[-1]
+    # split long windows into chunks of max_len: a (window, chunk) pair is one group
+    chunk = torch.div(rank, max_len, rounding_mode="floor")  # [V]
+    sub_key = run_id * (int(counts.max()) // max_len + 1) + chunk  # [V], monotone in sorted order
+    sub_run, sub_rank, sub_counts = _rank_in_run(sub_key)
+    bucket_len = torch.tensor(buckets, device=device)
+    group_bucket = torch.searchsorted(bucket_len, sub_counts)  # [R'] smallest bucket >= count
+    out: list[TokenGroups] = []
+    for b, length in enumerate(buckets):
+        groups_in_b = torch.nonzero(group_bucket == b).flatten()  # [Gb]
+        if len(groups_in_b) == 0:
+            continue
+        slot = torch.full((int(sub_counts.numel()),), -1, dtype=torch.long, device=device)
+        slot[groups_in_b] = torch.arange(len(groups_in_b), device=device)
+        token_slot = slot[sub_run]  # [V] group slot in this bucket or -1
+        sel = token_slot >= 0
+        index = torch.full((len(groups_in_b), length), num_tokens, dtype=torch.long, device=device)
+        index[token_slot[sel], sub_rank[sel]] = order[sel]  # [Gb, L]
+        out.append(TokenGroups(index=index, valid_mask=index < num_tokens))
+    return out
+
+
+def flat_groups(partition: WindowPartition, batch_idx: Tensor, group_size: int, y_major: bool) -> TokenGroups:
+    """Equal-size groups cut from each sample's window-sorted token sequence (FlatFormer-style).
+
+    Tokens are sorted by (window, in-window raster; x- or y-major), then each sample's sequence is cut
+    into groups of `group_size`; only a sample's last group is padded.
+    """
+    key = partition.window_key
+    num_tokens = len(key)
+    device = key.device
+    if num_tokens == 0:
+        empty = torch.zeros((0, group_size), dtype=torch.long, device=device)
+        return TokenGroups(index=empty, valid_mask=empty.bool())
+    a, b = partition.in_window_xy[:, 0], partition.in_window_xy[:, 1]
+    raster = (b << 10) + a if y_major else (a << 10) + b  # [V]
+    by_raster = torch.argsort(raster, stable=True)  # [V]
+    order = by_raster[torch.argsort(key[by_raster], stable=True)]  # [V]; key holds the batch first
+    sample = batch_idx[order]  # [V] non-decreasing
+    _, rank, counts = _rank_in_run(sample)
+    groups_per_sample = torch.div(counts + group_size - 1, group_size, rounding_mode="floor")  # [S]
+    group_offset = torch.cumsum(groups_per_sample, 0) - groups_per_sample  # [S]
+    _, sample_run = torch.unique_consecutive(sample, return_inverse=True)
+    gid = group_offset[sample_run] + torch.div(rank, group_size, rounding_mode="floor")  # [V]
+    index = torch.full(
+        (int(groups_per_sample.sum()), group_size), num_tokens, dtype=torch.long, device=device
+    )
+    index[gid, rank % group_size] = order  # [G, L]
+    return TokenGroups(index=index, valid_mask=index < num_tokens)

@@ -1,0 +1,119 @@
+"""Configuration of the synthetic LiDAR world: scene extent, sensor style, object counts, noise.
+
+Every field is a distribution the simulator samples per frame under the frame's seed; a value that
+should be fixed is given as a degenerate range ``(v, v)``. Presets (class methods) name the configs the
+project uses: :meth:`SimConfig.training` (small, CPU-trainable frames) and :meth:`SimConfig.benchmark`
+(200 m scenes of about 100k points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+SensorStyle = Literal["random", "vlp32", "hdl64", "os128", "hdl32"]
+Range = tuple[float, float]
+IntRange = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Distributions behind one simulated frame (units: metres, degrees where named ``_deg``)."""
+
+    # Scene extent: objects and clutter are placed with their centres within this radius of the sensor.
+    # The issue asks for 50-200 m; 75 m matches the KITTI / nuScenes evaluation ranges.
+    scene_range_m: float = 75.0
+    # Rays are cast up to this range; returns beyond it are dropped (ground may extend past the scene).
+    max_range_m: float = 100.0
+    # Returns closer than this are dropped (the ego vehicle's roof and body block them on real cars).
+    min_range_m: float = 2.5
+
+    # Sensor style: "random" draws one of the named styles per frame; the others force it.
+    # vlp32: Velodyne VLP-32C-like non-uniform -25..+15 deg (Argoverse 2 style);
+    # hdl64: HDL-64E-like -24.9..+2 deg (KITTI style); os128: 128 beams -25..+15 deg;
+    # hdl32: HDL-32E-like -30.7..+10.7 deg, ~1084 azimuth steps (nuScenes style).
+    sensor: SensorStyle = "random"
+    # Probabilities of vlp32, hdl64, os128, hdl32 when sensor == "random".
+    style_probs: tuple[float, float, float, float] = (0.3, 0.3, 0.2, 0.2)
+    # Sensor mounting height above the ground below it.
+    mount_height_m: Range = (1.6, 2.0)
+    # Azimuth steps per revolution; None uses the style's own range (vlp32 1024-2048, hdl64 1800-2100,
+    # os128 1024-2048, hdl32 1000-1200).
+    azimuth_steps: IntRange | None = None
+    # Multiplier on the azimuth steps (density); 1.0 keeps the sensor's native resolution.
+    density_scale: Range = (1.0, 1.0)
+    # Upper bound on beams x azimuth steps; the azimuth steps shrink to fit (None: no cap).
+    max_rays: int | None = None
+    # Per-beam elevation calibration jitter (std, degrees).
+    elevation_jitter_deg: float = 0.03
+
+    # Range noise std (metres), drawn per frame.
+    range_noise_m: Range = (0.01, 0.03)
+    # Probability that a return is randomly lost, drawn per frame.
+    dropout: Range = (0.0, 0.08)
+    # Returns whose signal reflectivity * cos(incidence) * (50 m / range)^2 falls below this are lost
+    # (grazing far ground, dark far cars). The threshold is scaled per frame by sensitivity.
+    min_return_signal: float = 0.002
+    sensitivity: Range = (0.5, 2.0)
+    # Global intensity gain per frame (real sensors report differently scaled intensity).
+    intensity_scale: Range = (0.6, 1.4)
+    # Intensity noise std before clipping to [0, 1].
+    intensity_noise: float = 0.02
+
+    # Ground: plane tilt (|gradient| per axis) and the amplitude of a few long-wavelength sinusoids.
+    ground_tilt: float = 0.008
+    ground_amplitude_m: Range = (0.0, 0.3)
+    ground_wavelength_m: Range = (60.0, 300.0)
+
+    # Labelled objects per frame, as inclusive count ranges (placement may fall short when crowded).
+    num_cars: IntRange = (8, 20)
+    num_trucks: IntRange = (0, 3)
+    num_buses: IntRange = (0, 2)
+    num_pedestrians: IntRange = (3, 12)
+    num_cyclists: IntRange = (1, 5)
+    # Fraction of buses that are articulated (16-18 m, labelled bus).
+    articulated_bus_prob: float = 0.3
+
+    # Unlabelled clutter: trailers (box on wheels, no cab) are deliberately NOT labelled (hard negatives).
+    num_trailers: IntRange = (0, 2)
+    building_prob: float = 0.7  # probability that a side of the road is lined with buildings
+    cross_road_prob: float = 0.4  # probability of a perpendicular cross road (intersection)
+    road_aligned_prob: float = 0.85  # probability that the road runs along the ego heading (x)
+
+    @staticmethod
+    def training() -> SimConfig:
+        """Small frames for training on a 2-core CPU: 50 m scenes, ~20-40k points, random sensor."""
+        return SimConfig(
+            scene_range_m=50.0,
+            max_range_m=60.0,
+            max_rays=45_000,
+            num_cars=(6, 14),
+            num_trucks=(0, 2),
+            num_buses=(0, 2),
+            num_pedestrians=(3, 10),
+            num_cyclists=(1, 4),
+            num_trailers=(0, 1),
+        )
+
+    @staticmethod
+    def benchmark() -> SimConfig:
+        """The benchmark frame: 200 m scene, HDL-64E-like sensor, ~100k points."""
+        return SimConfig(
+            scene_range_m=200.0,
+            max_range_m=220.0,
+            sensor="hdl64",
+            num_cars=(30, 60),
+            num_trucks=(2, 6),
+            num_buses=(1, 4),
+            num_pedestrians=(10, 30),
+            num_cyclists=(4, 12),
+            num_trailers=(1, 3),
+        )
+
+    def with_sensor(self, sensor: SensorStyle) -> SimConfig:
+        """The same config with the sensor style forced."""
+        return replace(self, sensor=sensor)
+
+    def noiseless(self) -> SimConfig:
+        """The same config without range noise, random dropout or signal loss (for exact geometry tests)."""
+        return replace(self, range_noise_m=(0.0, 0.0), dropout=(0.0, 0.0), min_return_signal=0.0)

@@ -1,0 +1,212 @@
+"""Point-cloud wire codec: msgpack header + raw little-endian float32 points, strictly validated.
+
+A ``PointCloudV1`` travels as one msgpack map whose keys are the model's field names and whose ``points``
+value is a msgpack ``bin`` of ``num_points * len(fields) * 4`` bytes. Decoding unpacks the map (no pickle,
+no ext types, bounded sizes), checks every limit before pydantic sees the message, and views the points
+with ``np.frombuffer`` (no copy of the unpacked bytes). Every refusal is a ``CloudRejected`` that names the
+field and the limit, and converts into an ``ErrorV1``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import msgpack
+import numpy as np
+from pydantic import ValidationError
+
+from schemas import ErrorCode, ErrorV1, PointCloudV1
+
+#: What to do with NaN / Inf values: refuse the message, or drop the rows that hold them.
+NonFinitePolicy = Literal["reject", "drop"]
+
+_HEADER_LIMIT = 64 * 1024  # strings / arrays / maps in the header are tiny; bounds a hostile payload
+
+
+@dataclass(frozen=True)
+class CodecLimits:
+    """Limits a decoded cloud must respect (the defaults fit any automotive LiDAR with margin)."""
+
+    max_points: int = 2_000_000  # rows per cloud; a 128-beam sensor gives ~260k
+    max_bytes: int = 128 * 1024 * 1024  # whole payload, bytes
+    nonfinite: NonFinitePolicy = "reject"  # NaN / Inf anywhere in the points
+
+
+class CloudRejected(ValueError):
+    """A message that is not a valid PointCloudV1: what broke (code, field) and the limit it broke."""
+
+    def __init__(self, code: ErrorCode, reason: str, field: str | None = None, limit: str | None = None):
+        super().__init__(reason if field is None else f"{field}: {reason}")
+        self.code: ErrorCode = code
+        self.reason = reason
+        self.field = field
+        self.limit = limit
+        self.seq: int | None = None
+
+    def to_error(
+        self, key: str, worker_id: str, sensor_id: str | None = None, stamp_ns: int | None = None
+    ) -> ErrorV1:
+        """The ErrorV1 a worker publishes for this rejection of a message that arrived on key."""
+        return ErrorV1(
+            worker_id=worker_id,
+            stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
+            key=key,
+            sensor_id=sensor_id,
+            seq=self.seq,
+            code=self.code,
+            field=self.field,
+            limit=self.limit,
+            reason=self.reason,
+        )
+
+
+@dataclass(frozen=True)
+class DecodedCloud:
+    """A validated cloud: its header (``msg``, points bytes included) and ``points`` [N, F] float32 view.
+
+    ``points`` is a read-only view of ``msg.points`` unless the non-finite policy dropped rows (then a copy).
+    """
+
+    msg: PointCloudV1
+    points: np.ndarray
+
+
+def encode_cloud(
+    points: np.ndarray,
+    sensor_id: str,
+    frame_id: str,
+    stamp_ns: int,
+    seq: int,
+    fields: tuple[str, ...] = ("x", "y", "z", "intensity"),
+) -> bytes:
+    """msgpack payload of a PointCloudV1 from points [N, F] (converted to little-endian float32)."""
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != len(fields):
+        raise ValueError(f"points must be [N, {len(fields)}] for fields {fields}, got {pts.shape}")
+    msg = PointCloudV1(
+        sensor_id=sensor_id,
+        frame_id=frame_id,
+        stamp_ns=stamp_ns,
+        seq=seq,
+        fields=tuple(fields),
+        num_points=len(pts),
+        points=pts.tobytes(),
+    )
+    return encode_message(msg)
+
+
+def encode_message(msg: PointCloudV1) -> bytes:
+    """msgpack payload of an already built PointCloudV1 (no validation beyond the model's own)."""
+    return msgpack.packb(
+        {
+            "schema_version": msg.schema_version,
+            "sensor_id": msg.sensor_id,
+            "frame_id": msg.frame_id,
+            "stamp_ns": msg.stamp_ns,
+            "seq": msg.seq,
+            "fields": list(msg.fields),
+            "dtype": msg.dtype,
+            "num_points": msg.num_points,
+            "points": msg.points,
+        },
+        use_bin_type=True,
+    )
+
+
+def _reject_ext(code: int, data: bytes) -> None:
+    raise CloudRejected("decode", f"msgpack extension type {code} is not allowed", limit="no ext types")
+
+
+def _first_error_field(err: ValidationError) -> tuple[str | None, str]:
+    first = err.errors(include_url=False)[0]
+    loc = ".".join(str(p) for p in first["loc"]) or None
+    return loc, first["msg"]
+
+
+def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> DecodedCloud:
+    """Validate and decode one msgpack PointCloudV1 payload; raises CloudRejected naming field and limit."""
+    if len(payload) > limits.max_bytes:
+        raise CloudRejected(
+            "limit", f"payload is {len(payload)} bytes", field="points", limit=f"bytes <= {limits.max_bytes}"
+        )
+    try:
+        raw = msgpack.unpackb(
+            payload,
+            raw=False,
+            use_list=False,
+            strict_map_key=True,
+            ext_hook=_reject_ext,
+            timestamp=0,
+            max_bin_len=limits.max_bytes,
+            max_str_len=_HEADER_LIMIT,
+            max_array_len=_HEADER_LIMIT,
+            max_map_len=64,
+            max_ext_len=0,
+        )
+    except CloudRejected:
+        raise
+    except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
+        raise CloudRejected("decode", f"not a msgpack message: {type(exc).__name__}: {exc}") from None
+    if not isinstance(raw, dict):
+        raise CloudRejected("decode", f"expected a msgpack map, got {type(raw).__name__}", limit="map")
+    for key, value in raw.items():
+        if isinstance(value, msgpack.Timestamp):
+            raise CloudRejected("decode", "msgpack timestamp extension is not allowed", field=str(key))
+    seq = raw.get("seq") if isinstance(raw.get("seq"), int) else None
+
+    def reject(code: ErrorCode, reason: str, field: str | None, limit: str | None = None) -> CloudRejected:
+        err = CloudRejected(code, reason, field=field, limit=limit)
+        err.seq = seq
+        return err
+
+    dtype = raw.get("dtype", "float32")
+    if dtype != "float32":
+        raise reject("dtype", f"dtype {dtype!r} is not supported", "dtype", "dtype == 'float32'")
+    num_points = raw.get("num_points")
+    if isinstance(num_points, int) and not isinstance(num_points, bool) and num_points > limits.max_points:
+        raise reject(
+            "limit", f"{num_points} points", "num_points", f"num_points <= {limits.max_points}"
+        )
+    try:
+        msg = PointCloudV1.model_validate(raw)
+    except ValidationError as exc:
+        field, text = _first_error_field(exc)
+        raise reject("schema", text, field) from None
+
+    fields = msg.fields
+    if len(set(fields)) != len(fields):
+        raise reject("schema", f"duplicate column names in {list(fields)}", "fields", "unique names")
+    missing = [name for name in ("x", "y", "z") if name not in fields]
+    if missing:
+        raise reject("schema", f"missing columns {missing}", "fields", "fields include x, y, z")
+    expected = msg.num_points * len(fields) * 4
+    if len(msg.points) != expected:
+        raise reject(
+            "schema",
+            f"{len(msg.points)} bytes for {msg.num_points} points x {len(fields)} fields x 4",
+            "points",
+            f"len(points) == num_points * len(fields) * 4 == {expected}",
+        )
+    points = np.frombuffer(msg.points, dtype="<f4").reshape(msg.num_points, len(fields))  # [N, F]
+    finite = _finite_rows(points)
+    if finite is not None:
+        if limits.nonfinite == "reject":
+            bad = int((~finite).sum())
+            raise reject(
+                "nonfinite", f"{bad} of {msg.num_points} points hold NaN or Inf", "points", "finite values"
+            )
+        points = points[finite]  # [N', F]
+    return DecodedCloud(msg, points)
+
+
+def _finite_rows(points: np.ndarray) -> np.ndarray | None:
+    """Mask [N] bool of rows without NaN/Inf, or None when every value is finite (the fast common case)."""
+    if points.size == 0:
+        return None
+    total = float(np.add.reduce(points, axis=None, dtype=np.float64))
+    if math.isfinite(total):
+        return None  # a sum of finite float32 values in float64 cannot overflow for any N we accept
+    return np.isfinite(points).all(axis=1)

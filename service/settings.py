@@ -1,0 +1,222 @@
+"""Service settings: environment (``FSD_...``), CLI flags and an optional zenoh JSON5 file, with safe defaults.
+
+Precedence, highest first: CLI flags (passed as keyword arguments), environment variables, a zenoh JSON5
+file for the session (``--zenoh-config`` / ``FSD_ZENOH_CONFIG`` / ``ZENOH_CONFIG``), then the defaults
+below. The defaults work alone on one machine: peer mode, the worker listening on ``tcp/127.0.0.1:7447``
+and the tools connecting there, multicast scouting off, the shipped ``cpu`` checkpoint, CPU.
+
+Per-sensor settings say how each sensor's cloud reaches the model's canonical frame (ground at z = 0):
+an optional 4 x 4 extrinsic ``canonical_from_sensor``, then a z offset (e.g. 1.73 m for KITTI's
+Velodyne), and an intensity scale to [0, 1] (e.g. 1/255). They match a sensor by id or by key expression;
+the first match wins, and an unmatched sensor uses the identity.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from service.codec import CodecLimits
+
+
+
+class StartupError(RuntimeError):
+    """The service cannot start: bad configuration, missing checkpoint, unreachable router. Says what to fix."""
+
+
+def _split_list(value: Any) -> Any:
+    """Accept a JSON list or a comma-separated string for list settings (env vars are strings)."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            return json.loads(text)
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
+
+class SensorSettings(BaseModel):
+    """How one sensor's clouds are brought into the canonical frame; matched by sensor_id or key pattern."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sensor_id: str | None = Field(None, description="Exact sensor id this entry applies to, e.g. 'front'.")
+    key: str | None = Field(None, description="zenoh key expression this entry applies to, e.g. 'lidar/kitti*/**'.")
+    z_offset: float = Field(0.0, description="Metres added to z (after the extrinsic): sensor height for KITTI.")
+    canonical_from_sensor: tuple[tuple[float, float, float, float], ...] | None = Field(
+        None, description="Optional 4 x 4 rigid transform, row-major, from the sensor frame to the canonical one."
+    )
+    intensity_scale: float = Field(1.0, gt=0.0, description="Factor mapping the sensor's intensity to [0, 1].")
+
+    @model_validator(mode="after")
+    def _check(self) -> SensorSettings:
+        if (self.sensor_id is None) == (self.key is None):
+            raise ValueError("a sensor entry needs exactly one of 'sensor_id' or 'key'")
+        if self.canonical_from_sensor is not None:
+            mat = np.asarray(self.canonical_from_sensor, dtype=np.float64)
+            if mat.shape != (4, 4) or not np.allclose(mat[3], [0, 0, 0, 1]):
+                raise ValueError("canonical_from_sensor must be a 4 x 4 matrix whose last row is 0 0 0 1")
+            if not np.allclose(mat[:3, :3] @ mat[:3, :3].T, np.eye(3), atol=1e-4):
+                raise ValueError("canonical_from_sensor must have an orthonormal rotation block")
+        return self
+
+    def matches(self, sensor_id: str, key: str) -> bool:
+        """Whether this entry applies to a cloud from sensor_id that arrived on key."""
+        if self.sensor_id is not None:
+            return self.sensor_id == sensor_id
+        import zenoh
+
+        return zenoh.KeyExpr(self.key).intersects(zenoh.KeyExpr(key))
+
+    def transform(self) -> np.ndarray:
+        """[4, 4] float64 canonical_from_sensor including the z offset."""
+        mat = np.eye(4) if self.canonical_from_sensor is None else np.asarray(self.canonical_from_sensor)
+        out = mat.astype(np.float64).copy()
+        out[2, 3] += self.z_offset
+        return out
+
+
+class ZenohSettings(BaseSettings):
+    """How a process joins the zenoh bus: mode, endpoints, scouting and an optional JSON5 config file."""
+
+    model_config = SettingsConfigDict(env_prefix="FSD_", extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode.")
+    listen: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Endpoints to listen on."
+    )
+    connect: Annotated[list[str], NoDecode] = Field(default_factory=list, description="Endpoints to connect to.")
+    multicast_scouting: bool = Field(False, description="Enable UDP multicast scouting (off unless asked for).")
+    zenoh_config: Path | None = Field(
+        None,
+        validation_alias=AliasChoices("zenoh_config", "FSD_ZENOH_CONFIG", "ZENOH_CONFIG"),
+        description="zenoh JSON5 config file used as the base; explicit settings override its keys.",
+    )
+    lease_ms: int | None = Field(
+        2000, gt=0, description="zenoh transport lease, ms: a hung process disappears after about this long."
+    )
+
+    @field_validator("listen", "connect", mode="before")
+    @classmethod
+    def _lists(cls, value: Any) -> Any:
+        return _split_list(value)
+
+    @field_validator("zenoh_config")
+    @classmethod
+    def _config_exists(cls, value: Path | None) -> Path | None:
+        if value is not None and not value.is_file():
+            raise ValueError(f"zenoh config file {value} does not exist")
+        return value
+
+
+class WorkerSettings(ZenohSettings):
+    """Everything ``fsd-service run`` needs: bus, keys, model, batching, limits, diagnostics, sensors."""
+
+    worker_id: str = Field(
+        default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}",
+        pattern=r"^[A-Za-z0-9_.\-]+$",
+        description="Id of this worker in health keys; no '/', '*', '$' or '?'.",
+    )
+    input_key: str = Field("lidar/*/points", description="Key expression the clouds arrive on.")
+    detections_key: str = Field("fsd/detections", description="Where DetectionsV1 are published.")
+    latency_key: str = Field("fsd/latency", description="Where LatencyV1 are published.")
+    health_key: str = Field("fsd/health", description="Where HealthV1 is published; queryable at <key>/<id>.")
+    errors_key: str = Field("fsd/errors", description="Where ErrorV1 are published.")
+    checkpoint: str = Field("cpu", description="Checkpoint path (*.pt) or preset name ('cpu', 'paper', 'tiny').")
+    device: str = Field("cpu", description="Torch device: 'cpu', 'cuda', 'cuda:1', ...")
+    max_batch: int = Field(4, ge=1, le=64, description="Largest number of clouds inferred together.")
+    max_wait_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="Longest wait to fill a batch, ms.")
+    inbox_depth: int = Field(1, ge=1, le=64, description="Clouds kept per sensor; older ones are dropped.")
+    max_sensors: int = Field(64, ge=1, description="Distinct sensors accepted; more are rejected.")
+    max_points: int = Field(2_000_000, ge=1, description="Most points accepted in one cloud.")
+    max_bytes: int = Field(128 * 1024 * 1024, ge=1024, description="Largest accepted payload, bytes.")
+    nonfinite: Literal["reject", "drop"] = Field("reject", description="NaN/Inf policy: reject or drop rows.")
+    health_period_s: float = Field(1.0, gt=0.0, description="Period of HealthV1 publication, s.")
+    warn_processing_ms: float = Field(200.0, gt=0.0, description="Processing time over which health warns, ms.")
+    error_after_ms: float = Field(
+        1000.0, gt=0.0, description="How long processing must stay over the threshold before error, ms."
+    )
+    drain_timeout_s: float = Field(10.0, gt=0.0, description="Longest SIGTERM waits for in-flight work, s.")
+    warmup_points: int = Field(20_000, ge=0, description="Points in the synthetic warm-up cloud (0: skip).")
+    debug_extra_latency_ms: float = Field(
+        0.0, ge=0.0, description="Testing aid: sleep this long after each batch to emulate a slow model, ms."
+    )
+    sensors: tuple[SensorSettings, ...] = Field((), description="Per-sensor transforms, first match wins.")
+
+    @field_validator("checkpoint")
+    @classmethod
+    def _checkpoint_exists(cls, value: str) -> str:
+        looks_like_path = "/" in value or "." in value or "\\" in value
+        if looks_like_path and not Path(value).expanduser().is_file():
+            raise ValueError(f"checkpoint file {value!r} does not exist (or pass a preset name such as 'cpu')")
+        return value
+
+    @field_validator("device")
+    @classmethod
+    def _device_name(cls, value: str) -> str:
+        if value != "cpu" and not value.startswith("cuda"):
+            raise ValueError(f"device {value!r} must be 'cpu' or 'cuda[:N]'")
+        return value
+
+    def codec_limits(self) -> CodecLimits:
+        """The decode limits these settings ask for."""
+        return CodecLimits(max_points=self.max_points, max_bytes=self.max_bytes, nonfinite=self.nonfinite)
+
+    def sensor_for(self, sensor_id: str, key: str) -> SensorSettings | None:
+        """The first per-sensor entry matching a cloud, or None (identity transform, scale 1)."""
+        return next((s for s in self.sensors if s.matches(sensor_id, key)), None)
+
+
+class ClientSettings(ZenohSettings):
+    """Bus settings of the tools (publish, echo, health): connect to a local worker by default."""
+
+    model_config = SettingsConfigDict(env_prefix="FSD_CLIENT_", extra="forbid", frozen=True)
+
+    listen: Annotated[list[str], NoDecode] = Field(default_factory=list, description="Endpoints to listen on.")
+    connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Endpoints to connect to."
+    )
+
+
+def _explain(exc: ValidationError, what: str) -> StartupError:
+    lines = [f"invalid {what}:"]
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(p) for p in err["loc"]) or "(settings)"
+        lines.append(f"  {loc}: {err['msg']} (got {err.get('input')!r})")
+    return StartupError("\n".join(lines))
+
+
+def load_worker_settings(**overrides: Any) -> WorkerSettings:
+    """WorkerSettings from env + overrides (CLI flags; None values are ignored); StartupError when invalid."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        return WorkerSettings(**given)
+    except ValidationError as exc:
+        raise _explain(exc, "worker settings") from None
+    except (ValueError, json.JSONDecodeError) as exc:
+        raise StartupError(f"invalid worker settings: {exc}") from None
+
+
+def load_client_settings(**overrides: Any) -> ClientSettings:
+    """ClientSettings from env + overrides (CLI flags; None values are ignored); StartupError when invalid."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        return ClientSettings(**given)
+    except ValidationError as exc:
+        raise _explain(exc, "client settings") from None
+    except (ValueError, json.JSONDecodeError) as exc:
+        raise StartupError(f"invalid client settings: {exc}") from None

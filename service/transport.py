@@ -1,0 +1,77 @@
+"""zenoh edge of the service: session config from settings, encodings and QoS of every stream.
+
+QoS (reference/zenoh.md §5): clouds are published with BLOCK congestion control (DROP loses fragmented
+multi-MB messages through a router); the worker's small outputs use DROP with REAL_TIME priority and
+express so they overtake queued cloud fragments. ``transport/unicast/lowlatency`` is never enabled: it
+cannot carry fragmented messages.
+"""
+
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+from service.settings import StartupError, ZenohSettings
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """The zenoh.Config these settings describe.
+
+    Without a file: mode, listen and connect from the settings. With a file: the file is the base and only
+    the settings given explicitly (env or CLI) override it. Multicast scouting is always set from
+    ``multicast_scouting`` (off unless asked for); gossip follows it.
+    """
+    explicit = settings.model_fields_set
+    try:
+        if settings.zenoh_config is not None:
+            cfg = zenoh.Config.from_file(str(settings.zenoh_config))
+        else:
+            cfg = zenoh.Config()
+            explicit = explicit | {"mode", "listen", "connect", "lease_ms"}
+        if "mode" in explicit:
+            cfg.insert_json5("mode", json.dumps(settings.mode))
+        if "listen" in explicit:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+        if "connect" in explicit:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        if "lease_ms" in explicit and settings.lease_ms is not None:
+            cfg.insert_json5("transport/link/tx/lease", json.dumps(settings.lease_ms))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+        cfg.insert_json5("scouting/gossip/enabled", json.dumps(settings.multicast_scouting))
+    except zenoh.ZError as exc:
+        source = settings.zenoh_config or "settings"
+        raise StartupError(f"bad zenoh configuration ({source}): {exc}") from None
+    return cfg
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a zenoh session or raise StartupError naming the endpoints that failed and what to check."""
+    cfg = zenoh_config(settings)
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        mode = json.loads(cfg.get_json("mode")) or "peer"
+        endpoints = json.loads(cfg.get_json("connect/endpoints"))
+        listen = json.loads(cfg.get_json("listen/endpoints"))
+        if mode == "client":
+            hint = f"is a zenoh router running and reachable at {endpoints}?"
+        else:
+            hint = f"is another process already listening on {listen}? (pick another with --listen)"
+        raise StartupError(f"could not open the zenoh session in {mode} mode: {exc}; {hint}") from None
+
+
+def sensor_from_key(pattern: str, key: str) -> str:
+    """Sensor id of a cloud key: the chunks that fill pattern's ``*`` wildcards, else the whole key.
+
+    ``sensor_from_key("lidar/*/points", "lidar/front/points") == "front"``.
+    """
+    pat, chunks = pattern.split("/"), key.split("/")
+    if len(pat) == len(chunks) and "**" not in pat:
+        picked = [c for p, c in zip(pat, chunks, strict=True) if p == "*"]
+        if picked:
+            return "/".join(picked)
+    return key

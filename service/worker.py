@@ -1,0 +1,376 @@
+"""Detection worker: zenoh clouds in, micro-batched FSD inference, detections / latency / health / errors out.
+
+Threads (DESIGN.md house rule 9: zenoh is an edge):
+
+- zenoh's subscriber thread runs ``_on_cloud``: copy the payload, decode and validate it (bounded, no
+  zenoh calls, no waiting), then put it in the per-sensor latest-wins inbox or queue an ErrorV1.
+- the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, hand the
+  results to the outbox.
+- the outbox thread is the only one that publishes: detections + latency, errors, health every period,
+  and replies to health queries (queued by the queryable callback) on the concrete key.
+- the main thread opens the session, waits for a signal and runs the lifecycle
+  starting -> ready -> draining -> stopped.
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from schemas import ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
+from service.codec import CloudRejected, DecodedCloud, decode_cloud
+from service.convert import detections_message, model_info
+from service.health import Monitor
+from service.inbox import LatestInbox, collect_batch
+from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
+from service.settings import StartupError, WorkerSettings
+from service.transport import JSON, open_session, sensor_from_key
+
+_ERROR_OUTBOX = 256  # queued ErrorV1 beyond this are counted, not published (a flood must not grow memory)
+
+
+@dataclass(frozen=True)
+class _Inbound:
+    """A decoded cloud waiting for the model; times are time.monotonic_ns()."""
+
+    key: str
+    cloud: DecodedCloud
+    received_ns: int
+    decode_ms: float
+
+
+@dataclass(frozen=True)
+class _Result:
+    """Detections of one cloud ready to publish."""
+
+    sensor_id: str
+    inbound: _Inbound
+    message: object  # DetectionsV1
+    batch_started_ns: int
+
+
+class Worker:
+    """One detection worker on one zenoh session; ``start`` then ``stop``, or ``run`` for the whole life."""
+
+    def __init__(self, settings: WorkerSettings, predictor: Predictor | None = None):
+        self.settings = settings
+        self.monitor = Monitor(
+            settings.worker_id,
+            settings.warn_processing_ms,
+            settings.error_after_ms,
+            settings.max_batch,
+            settings.max_wait_ms,
+        )
+        self._predictor = predictor
+        self._limits = settings.codec_limits()
+        self._inbox: LatestInbox[_Inbound] = LatestInbox(settings.inbox_depth)
+        self._outbox: queue.Queue = queue.Queue()
+        self._errors_pending = 0
+        self._errors_lock = threading.Lock()
+        self._transforms: dict[str, SensorTransform] = {}
+        self._draining = threading.Event()
+        self._ready = threading.Event()
+        self._startup_error: BaseException | None = None
+        self._session: zenoh.Session | None = None
+        self._subscriber = None
+        self._queryable = None
+        self._token = None
+        self._threads: list[threading.Thread] = []
+
+    # ----------------------------------------------------------------------------------------- lifecycle
+    def start(self, ready_timeout_s: float = 600.0) -> None:
+        """Open the session, declare everything, load and warm up the model; returns once ready.
+
+        Raises StartupError when the session, the model or the warm-up fails.
+        """
+        s = self.settings
+        self._session = open_session(s)
+        self._pub_det = self._session.declare_publisher(s.detections_key, **self._small_qos())
+        self._pub_lat = self._session.declare_publisher(s.latency_key, **self._small_qos())
+        self._pub_health = self._session.declare_publisher(s.health_key, **self._small_qos())
+        self._pub_err = self._session.declare_publisher(s.errors_key, **self._small_qos())
+        self._queryable = self._session.declare_queryable(self.health_query_key, self._on_query)
+        self._threads = [
+            threading.Thread(target=self._outbox_loop, name="fsd-outbox", daemon=True),
+            threading.Thread(target=self._predictor_loop, name="fsd-predictor", daemon=True),
+        ]
+        for thread in self._threads:
+            thread.start()
+        deadline = time.monotonic() + ready_timeout_s
+        while not self._ready.wait(0.1):
+            if self._startup_error is not None or time.monotonic() > deadline:
+                self._abort()
+                raise self._startup_error or StartupError("the model did not become ready in time")
+        # Intake starts only once the model is warm: no cloud waits behind the model load.
+        self._subscriber = self._session.declare_subscriber(s.input_key, self._on_cloud)
+        self._token = self._session.liveliness().declare_token(f"fsd/workers/{s.worker_id}")
+        self.monitor.set_state("ready")
+        self._outbox.put(("health", None))
+
+    @property
+    def health_query_key(self) -> str:
+        return f"{self.settings.health_key}/{self.settings.worker_id}"
+
+    def stop(self, timeout_s: float | None = None) -> bool:
+        """Stop intake, drain in-flight work, publish 'stopped', close; returns whether the drain finished."""
+        timeout_s = self.settings.drain_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        self.monitor.set_state("draining")
+        for entity in (self._subscriber, self._token):
+            if entity is not None:
+                entity.undeclare()
+        self._subscriber = self._token = None
+        self._outbox.put(("health", None))
+        self._draining.set()
+        self._inbox.close()
+        predictor = self._threads[1]
+        predictor.join(max(0.0, deadline - time.monotonic()))
+        drained = not predictor.is_alive()
+        if not drained:
+            leftover = [sid for sid, _ in self._inbox.clear()]
+            self.monitor.discarded(leftover)
+        self._outbox.put(("stop", None))
+        self._threads[0].join(max(1.0, deadline - time.monotonic()))
+        self.monitor.set_state("stopped")
+        self._publish_health()
+        self._close()
+        return drained
+
+    def _abort(self) -> None:
+        self._draining.set()
+        self._inbox.close()
+        self._outbox.put(("stop", None))
+        for thread in self._threads:
+            thread.join(5.0)
+        self._close()
+
+    def _close(self) -> None:
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    @staticmethod
+    def _small_qos() -> dict:
+        return {
+            "encoding": JSON,
+            "congestion_control": zenoh.CongestionControl.DROP,
+            "priority": zenoh.Priority.REAL_TIME,
+            "express": True,
+        }
+
+    # ----------------------------------------------------------------------------- zenoh callbacks (edge)
+    def _on_cloud(self, sample: zenoh.Sample) -> None:
+        """Subscriber callback: decode, validate, enqueue. Never blocks, never calls zenoh."""
+        key = str(sample.key_expr)
+        t0 = time.monotonic_ns()
+        sensor_id = sensor_from_key(self.settings.input_key, key)
+        if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
+            self._reject_unknown(key, sensor_id)
+            return
+        self.monitor.received(sensor_id, key)
+        try:
+            cloud = decode_cloud(sample.payload.to_bytes(), self._limits)
+        except CloudRejected as exc:
+            self._reject(key, sensor_id, exc.to_error(key, self.settings.worker_id, sensor_id))
+            return
+        inbound = _Inbound(key, cloud, t0, (time.monotonic_ns() - t0) / 1e6)
+        displaced = self._inbox.put(sensor_id, inbound)
+        self.monitor.queued(sensor_id, key, displaced is not None)
+
+    def _reject_unknown(self, key: str, sensor_id: str) -> None:
+        err = ErrorV1(
+            worker_id=self.settings.worker_id,
+            stamp_ns=time.time_ns(),
+            key=key,
+            sensor_id=sensor_id,
+            code="sensor",
+            field="sensor_id",
+            limit=f"at most {self.settings.max_sensors} sensors per worker (max_sensors)",
+            reason=f"sensor {sensor_id!r} would exceed the sensor limit; not counted",
+        )
+        self._queue_error(err)
+
+    def _reject(self, key: str, sensor_id: str, err: ErrorV1, in_flight: bool = False) -> None:
+        self.monitor.rejected(sensor_id, key, err, queued=in_flight)
+        self._queue_error(err)
+
+    def _queue_error(self, err: ErrorV1) -> None:
+        with self._errors_lock:
+            if self._errors_pending >= _ERROR_OUTBOX:
+                self.monitor.errors_not_published += 1
+                return
+            self._errors_pending += 1
+        self._outbox.put(("error", err))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Queryable callback: hand the query to the outbox thread, which replies."""
+        self._outbox.put(("query", query))
+
+    # ------------------------------------------------------------------------------------ predictor thread
+    def _predictor_loop(self) -> None:
+        try:
+            if self._predictor is None:
+                self._predictor = load_predictor(
+                    self.settings.checkpoint, self.settings.device, self.settings.debug_extra_latency_ms
+                )
+            self.monitor.model = model_info(self._predictor.detector)
+            self._outbox.put(("health", None))
+            self._predictor.warm_up(self.settings.warmup_points)
+        except BaseException as exc:  # reported to start(), which raises it in the main thread
+            self._startup_error = exc if isinstance(exc, StartupError) else StartupError(f"warm-up failed: {exc}")
+            return
+        self._ready.set()
+        max_wait_s = self.settings.max_wait_ms / 1e3
+        while True:
+            batch = collect_batch(self._inbox, self.settings.max_batch, max_wait_s)
+            if batch:
+                self._run_batch(batch)
+            elif self._draining.is_set():
+                return
+
+    def _transform_for(self, sensor_id: str, key: str) -> SensorTransform:
+        tf = self._transforms.get(key)
+        if tf is None:
+            entry = self.settings.sensor_for(sensor_id, key)
+            tf = IDENTITY if entry is None else SensorTransform(entry.transform(), entry.intensity_scale)
+            self._transforms[key] = tf
+        return tf
+
+    def _run_batch(self, batch: list[tuple[str, _Inbound]]) -> None:
+        started_ns = time.monotonic_ns()
+        self.monitor.taken([sid for sid, _ in batch])
+        transforms = [self._transform_for(sid, item.key) for sid, item in batch]
+        clouds = [
+            model_points(item.cloud.points, item.cloud.msg.fields, tf)
+            for (_, item), tf in zip(batch, transforms, strict=True)
+        ]
+        try:
+            results = self._predictor.predict(clouds, transforms)
+        except Exception as exc:  # the worker keeps serving; each cloud of the batch gets an ErrorV1
+            self.monitor.batch_failed(f"{type(exc).__name__}: {exc}")
+            for sid, item in batch:
+                err = CloudRejected("inference", f"the model raised {type(exc).__name__}: {exc}", field="points")
+                err.seq = item.cloud.msg.seq
+                self._reject(item.key, sid, err.to_error(item.key, self.settings.worker_id, sid), in_flight=True)
+            return
+        infer_ms = (time.monotonic_ns() - started_ns) / 1e6
+        self.monitor.batch_done(infer_ms)
+        model = self.monitor.model
+        for (sid, item), det in zip(batch, results, strict=True):
+            timing = FrameTimingV1(
+                decode_ms=item.decode_ms,
+                queue_ms=max(0.0, (started_ns - item.received_ns) / 1e6),
+                batch_size=len(batch),
+                infer_ms=infer_ms,
+            )
+            msg = detections_message(det, item.cloud.msg, self.settings.worker_id, model, timing)
+            self._outbox.put(("detections", _Result(sid, item, msg, started_ns)))
+
+    # --------------------------------------------------------------------------------------- outbox thread
+    def _outbox_loop(self) -> None:
+        period = self.settings.health_period_s
+        next_health = time.monotonic()
+        while True:
+            timeout = max(0.0, next_health - time.monotonic())
+            try:
+                kind, item = self._outbox.get(timeout=timeout)
+            except queue.Empty:
+                kind, item = "tick", None
+            if kind == "stop":
+                return
+            if kind == "detections":
+                self._publish_detections(item)
+            elif kind == "error":
+                with self._errors_lock:
+                    self._errors_pending -= 1
+                self._pub_err.put(item.model_dump_json())
+            elif kind == "query":
+                self._reply_health(item)
+            elif kind == "health":
+                self._publish_health()
+            if time.monotonic() >= next_health:
+                self._publish_health()
+                next_health = time.monotonic() + period
+
+    def _publish_detections(self, result: _Result) -> None:
+        t0 = time.monotonic_ns()
+        msg = result.message
+        self._pub_det.put(msg.model_dump_json())
+        t1 = time.monotonic_ns()
+        header: PointCloudV1 = result.inbound.cloud.msg
+        self.monitor.processed(result.sensor_id, header.seq, header.stamp_ns)
+        latency = LatencyV1(
+            worker_id=self.settings.worker_id,
+            sensor_id=header.sensor_id,
+            seq=header.seq,
+            stamp_ns=header.stamp_ns,
+            decode_ms=msg.timing.decode_ms,
+            queue_ms=msg.timing.queue_ms,
+            batch_size=msg.timing.batch_size,
+            infer_ms=msg.timing.infer_ms,
+            publish_ms=(t1 - t0) / 1e6,
+            service_ms=(t1 - result.inbound.received_ns) / 1e6,
+            age_ms=(time.time_ns() - header.stamp_ns) / 1e6,
+        )
+        self._pub_lat.put(latency.model_dump_json())
+
+    def _publish_health(self) -> None:
+        if self._session is not None:
+            self._pub_health.put(self.monitor.health().model_dump_json())
+
+    def _reply_health(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.health_query_key, self.monitor.health().model_dump_json(), encoding=JSON)
+        finally:
+            query.drop()
+
+
+def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log=sys.stderr) -> int:
+    """The whole life of ``fsd-service run``: start, serve until SIGTERM/SIGINT, drain, exit code.
+
+    Returns 0 after a clean drain, 1 when the drain timed out. A second signal exits at once (code 130).
+    Raises StartupError when the worker cannot start.
+    """
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame) -> None:
+        if stop.is_set():
+            print(f"fsd-service: second signal ({signal.Signals(signum).name}), exiting now", file=log, flush=True)
+            import os
+
+            os._exit(130)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        worker = Worker(settings, predictor)
+        print(f"fsd-service: worker {settings.worker_id} starting (model {settings.checkpoint!r})", file=log, flush=True)
+        worker.start()
+        info = worker.monitor.model
+        print(
+            f"fsd-service: ready: {info.name} {info.version} on {info.device}; listening on {settings.listen}, "
+            f"clouds from {settings.input_key!r}; health at {worker.health_query_key!r}",
+            file=log,
+            flush=True,
+        )
+        while not stop.wait(0.2):
+            pass
+        print("fsd-service: draining", file=log, flush=True)
+        drained = worker.stop()
+        counts = worker.monitor.health().sensors
+        total = {k: sum(getattr(s, k) for s in counts) for k in ("received", "processed", "dropped", "rejected")}
+        print(f"fsd-service: stopped ({'drained' if drained else 'drain timed out'}): {total}", file=log, flush=True)
+        return 0 if drained else 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+

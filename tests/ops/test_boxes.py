@@ -1,0 +1,260 @@
+"""Box geometry against shapely polygons and dense / Python-loop oracles."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import Polygon
+
+from fsd.ops import boxes as box_ops
+from fsd.ops.boxes import (
+    batched_nms_bev,
+    bev_iou,
+    bev_iou_aligned,
+    box_corners_3d,
+    box_corners_bev,
+    iou_3d,
+    iou_3d_aligned,
+    nms_bev,
+    points_in_boxes,
+    points_in_boxes_mask,
+    points_in_boxes_pairs,
+)
+
+
+def _poly(box) -> Polygon:
+    x, y, _, length, width, _, yaw = [float(v) for v in box]
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = length / 2, width / 2
+    pts = [
+        (x + dx * c - dy * s, y + dx * s + dy * c) for dx, dy in [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
+    ]
+    return Polygon(pts)
+
+
+def _shapely_iou(a, b, mode: str) -> float:
+    pa, pb = _poly(a), _poly(b)
+    inter = pa.intersection(pb).area
+    if mode == "bev":
+        union = pa.area + pb.area - inter
+    else:
+        zo = max(0.0, min(a[2] + a[5] / 2, b[2] + b[5] / 2) - max(a[2] - a[5] / 2, b[2] - b[5] / 2))
+        inter *= zo
+        union = a[3] * a[4] * a[5] + b[3] * b[4] * b[5] - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _random_boxes(n: int, seed: int, spread: float = 4.0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xyz = torch.rand(n, 3, generator=g, dtype=torch.float64) * spread - spread / 2
+    dims = torch.rand(n, 3, generator=g, dtype=torch.float64) * 4 + 0.3
+    yaw = torch.rand(n, 1, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi
+    return torch.cat([xyz, dims, yaw], dim=1)
+
+
+def test_corners():
+    box = torch.tensor([[1.0, 2.0, 3.0, 4.0, 2.0, 1.0, math.pi / 2]], dtype=torch.float64)
+    bev = box_corners_bev(box)[0]
+    torch.testing.assert_close(
+        bev, torch.tensor([[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], dtype=torch.float64)
+    )
+    assert Polygon(bev.tolist()).exterior.is_ccw
+    c3 = box_corners_3d(box)[0]
+    assert c3.shape == (8, 3)
+    assert c3[:4, 2].tolist() == [2.5] * 4 and c3[4:, 2].tolist() == [3.5] * 4
+    assert box_corners_3d(torch.zeros(0, 7)).shape == (0, 8, 3)
+
+
+def test_bev_and_3d_iou_match_shapely_random():
+    a = _random_boxes(40, 1)
+    b = _random_boxes(30, 2)
+    got_bev = bev_iou(a, b)
+    got_3d = iou_3d(a, b)
+    exp_bev = torch.tensor(
+        [[_shapely_iou(x.tolist(), y.tolist(), "bev") for y in b] for x in a], dtype=torch.float64
+    )
+    exp_3d = torch.tensor(
+        [[_shapely_iou(x.tolist(), y.tolist(), "3d") for y in b] for x in a], dtype=torch.float64
+    )
+    assert (exp_bev > 0).sum() > 100  # the test exercises real overlaps
+    torch.testing.assert_close(got_bev, exp_bev, atol=1e-5, rtol=0)
+    torch.testing.assert_close(got_3d, exp_3d, atol=1e-5, rtol=0)
+    torch.testing.assert_close(bev_iou_aligned(a[:30], b), exp_bev.diagonal(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(iou_3d_aligned(a[:30], b), exp_3d.diagonal(), atol=1e-5, rtol=0)
+
+
+def test_iou_special_cases():
+    base = [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.3]
+    cases = torch.tensor(
+        [
+            base,  # identical
+            [4.0 * math.cos(0.3), 4.0 * math.sin(0.3), 0.0, 4.0, 2.0, 1.5, 0.3],  # touching edge
+            [20.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.3],  # disjoint
+            [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.3 + math.pi / 4],  # rotated 45 deg
+            [0.5, 0.2, 0.6, 3.0, 3.0, 1.0, -1.0],  # partial in z as well
+            [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.3 + math.pi],  # flipped heading: same footprint
+        ],
+        dtype=torch.float64,
+    )
+    a = torch.tensor([base], dtype=torch.float64).expand(len(cases), -1)
+    exp = torch.tensor([_shapely_iou(base, c.tolist(), "bev") for c in cases], dtype=torch.float64)
+    torch.testing.assert_close(bev_iou_aligned(a, cases), exp, atol=1e-5, rtol=0)
+    exp3 = torch.tensor([_shapely_iou(base, c.tolist(), "3d") for c in cases], dtype=torch.float64)
+    torch.testing.assert_close(iou_3d_aligned(a, cases), exp3, atol=1e-5, rtol=0)
+    assert abs(float(bev_iou_aligned(a, cases)[0]) - 1.0) < 1e-9
+    assert float(bev_iou(cases[:1], cases[2:3])) == 0.0
+    assert bev_iou(torch.zeros(0, 7), cases).shape == (0, 6)
+    assert iou_3d(cases, torch.zeros(0, 7)).shape == (6, 0)
+    assert bev_iou_aligned(torch.zeros(0, 7), torch.zeros(0, 7)).shape == (0,)
+    assert bev_iou(cases.float(), cases.float()).dtype == torch.float32
+
+
+def test_points_in_boxes_inclusive_mask():
+    boxes = torch.tensor([[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0], [0.0, 0.0, 0.0, 2.0, 1.0, 1.0, math.pi / 2]])
+    pts = torch.tensor(
+        [[1.0, 0.5, 0.5], [1.0001, 0.0, 0.0], [0.0, 0.9, 0.0], [0.0, 0.0, -0.5], [5.0, 5.0, 5.0]]
+    )
+    mask = points_in_boxes_mask(pts, boxes)
+    assert mask.tolist() == [[True, False], [False, False], [False, True], [True, True], [False, False]]
+    assert points_in_boxes(pts, boxes).tolist() == [0, -1, 1, 0, -1]
+
+
+def _dense_pairs(points, pb, boxes, bb):
+    mask = points_in_boxes_mask(points, boxes) & (pb[:, None] == bb[None, :])
+    p, b = mask.nonzero(as_tuple=True)
+    order = torch.argsort(b * len(points) + p)
+    return p[order], b[order]
+
+
+@pytest.mark.parametrize("chunk", [None, 50])
+def test_pairs_match_dense_mask(monkeypatch, chunk):
+    if chunk is not None:
+        monkeypatch.setattr(box_ops, "PAIR_CHUNK", chunk)
+    g = torch.Generator().manual_seed(7)
+    points = torch.rand(6000, 3, generator=g) * torch.tensor([40.0, 30.0, 4.0]) - torch.tensor(
+        [20.0, 15.0, 1.0]
+    )
+    pb = torch.randint(0, 2, (6000,), generator=g)
+    boxes = _random_boxes(60, 8, spread=30.0).float()
+    boxes[:, 2] = 0.5
+    boxes[:, 5] += 1.0
+    boxes[:5, 3:5] *= 4  # a few large boxes
+    boxes[5, :2] = torch.tensor([100.0, 100.0])  # far outside every point
+    bb = torch.randint(0, 2, (60,), generator=g)
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    assert len(ep) > 1000
+    assert torch.equal(p, ep) and torch.equal(b, eb)
+    p3, b3 = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=3)
+    keep = [i for i in range(len(eb)) if int((eb[:i] == eb[i]).sum()) < 3]
+    assert torch.equal(p3, ep[keep]) and torch.equal(b3, eb[keep])
+    assert torch.equal(points_in_boxes(points, boxes), _first_box(points_in_boxes_mask(points, boxes)))
+
+
+def _first_box(mask):
+    out = torch.full((mask.shape[0],), -1, dtype=torch.int64)
+    for i in range(mask.shape[0]):
+        hits = mask[i].nonzero()
+        if len(hits):
+            out[i] = hits[0, 0]
+    return out
+
+
+def test_pairs_empty_and_single():
+    one = torch.zeros(1, dtype=torch.int64)
+    p, b = points_in_boxes_pairs(torch.zeros(0, 3), torch.zeros(0, dtype=torch.int64), torch.zeros(1, 7), one)
+    assert p.shape == (0,) and b.shape == (0,)
+    box = torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
+    p, b = points_in_boxes_pairs(torch.zeros(1, 3), one, box, one)
+    assert p.tolist() == [0] and b.tolist() == [0]
+    p, b = points_in_boxes_pairs(torch.zeros(1, 3), one, box, one + 1)  # other sample
+    assert p.numel() == 0
+    assert points_in_boxes(torch.zeros(2, 3), torch.zeros(0, 7)).tolist() == [-1, -1]
+
+
+def _greedy_oracle(boxes, scores, groups, thr):
+    order = sorted(range(len(boxes)), key=lambda i: (-float(scores[i]), i))
+    keep = []
+    for i in order:
+        if all(
+            groups[i] != groups[k] or _shapely_iou(boxes[i].tolist(), boxes[k].tolist(), "bev") <= thr
+            for k in keep
+        ):
+            keep.append(i)
+    return keep
+
+
+@pytest.mark.parametrize("thr", [0.1, 0.5])
+def test_nms_matches_greedy_oracle(thr):
+    boxes = _random_boxes(120, 11, spread=12.0)
+    scores = torch.rand(120, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    groups = torch.randint(0, 3, (120,), generator=torch.Generator().manual_seed(13))
+    zero = [0] * 120
+    assert nms_bev(boxes, scores, thr).tolist() == _greedy_oracle(boxes, scores, zero, thr)
+    assert batched_nms_bev(boxes, scores, groups, thr).tolist() == _greedy_oracle(
+        boxes, scores, groups.tolist(), thr
+    )
+    assert nms_bev(boxes, scores, thr, max_out=5).tolist() == _greedy_oracle(boxes, scores, zero, thr)[:5]
+
+
+def test_nms_empty_and_duplicates():
+    assert nms_bev(torch.zeros(0, 7), torch.zeros(0), 0.5).shape == (0,)
+    box = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    boxes = box.repeat(3, 1)
+    assert nms_bev(boxes, torch.tensor([0.2, 0.9, 0.5]), 0.5).tolist() == [1]
+    assert batched_nms_bev(boxes, torch.tensor([0.2, 0.9, 0.5]), torch.tensor([0, 0, 1]), 0.5).tolist() == [
+        1,
+        2,
+    ]
+    assert nms_bev(box, torch.ones(1), 0.5).tolist() == [0]
+
+
+def test_large_pairs_do_not_need_dense_memory():
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(200_000, 3, generator=g) * torch.tensor([200.0, 200.0, 6.0]) - torch.tensor(
+        [100.0, 100.0, 1.0]
+    )
+    boxes = _random_boxes(1000, 3, spread=180.0).float()
+    boxes[:, 2] = 1.0
+    p, b = points_in_boxes_pairs(
+        points, torch.zeros(200_000, dtype=torch.int64), boxes, torch.zeros(1000, dtype=torch.int64)
+    )
+    sample = torch.arange(0, 1000, 97)
+    mask = points_in_boxes_mask(points, boxes[sample])
+    for k, m in enumerate(sample.tolist()):
+        assert torch.equal(p[b == m], mask[:, k].nonzero().flatten())
+    assert np.all(np.diff(b.numpy()) >= 0)
+
+
+def test_av2_stored_point_counts_are_reproduced():
+    """Counting with points_in_boxes_pairs gives AV2's num_interior_pts for every box of the real fixture."""
+    feather = pytest.importorskip("pyarrow.feather")
+    root = Path(__file__).resolve().parents[2] / "../shared/data/real/av2/sensor/val"
+    logs = sorted(root.glob("*")) if root.is_dir() else []
+    if not logs:
+        pytest.skip("AV2 fixture not present")
+    ann = feather.read_table(logs[0] / "annotations.feather").to_pydict()
+    checked = 0
+    for lidar in sorted((logs[0] / "sensors" / "lidar").glob("*.feather")):
+        sweep = feather.read_table(lidar)
+        xyz = torch.from_numpy(np.stack([sweep.column(c).to_numpy().astype(np.float32) for c in "xyz"], 1))
+        ts = int(lidar.stem)
+        rows = [i for i, t in enumerate(ann["timestamp_ns"]) if t == ts]
+        boxes = torch.tensor(
+            [
+                [ann["tx_m"][i], ann["ty_m"][i], ann["tz_m"][i], ann["length_m"][i], ann["width_m"][i]]
+                + [ann["height_m"][i], 2 * math.atan2(ann["qz"][i], ann["qw"][i])]
+                for i in rows
+            ],
+            dtype=torch.float64,
+        )
+        stored = torch.tensor([ann["num_interior_pts"][i] for i in rows])
+        zeros_p = torch.zeros(len(xyz), dtype=torch.int64)
+        _, box_idx = points_in_boxes_pairs(xyz, zeros_p, boxes, torch.zeros(len(boxes), dtype=torch.int64))
+        assert torch.equal(torch.bincount(box_idx, minlength=len(boxes)), stored)
+        checked += len(rows)
+    assert checked > 100
