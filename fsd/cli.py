@@ -3,22 +3,98 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fsd", description="Fully Sparse 3D Object Detection (FSD)")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("train", help="train a detector")
-    sub.add_parser("eval", help="evaluate a checkpoint")
-    sub.add_parser("detect", help="detect objects in one point-cloud file")
-    sub.add_parser("bench", help="latency and range benchmarks")
+
+    tr = sub.add_parser("train", help="train a detector")
+    tr.add_argument("--preset", default="cpu", help="model preset: cpu, paper, tiny")
+    tr.add_argument("--variant", default=None, choices=["plain", "agg", "nogc", "full", "dense"])
+    tr.add_argument("--data", default="sim", help="training data (sim)")
+    tr.add_argument("--steps", type=int, default=1000)
+    tr.add_argument("--batch-size", type=int, default=2)
+    tr.add_argument("--lr", type=float, default=2e-3)
+    tr.add_argument("--num-frames", type=int, default=2000, help="size of the simulated training pool")
+    tr.add_argument("--ckpt-every", type=int, default=200)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--no-augment", action="store_true")
+    tr.add_argument("--no-resume", action="store_true")
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
+
+    ev = sub.add_parser("eval", help="evaluate a checkpoint")
+    ev.add_argument("--checkpoint", default="cpu", help="checkpoint path or preset name")
+    ev.add_argument("--data", default="sim:test", help="sim:test, sim:val, kitti:DIR, av2:DIR")
+    ev.add_argument("--frames", type=int, default=None)
+    ev.add_argument("--batch-size", type=int, default=4)
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--json", default=None, help="write the metrics JSON here")
+
+    de = sub.add_parser("detect", help="detect objects in one point-cloud file")
+    de.add_argument("--input", required=True)
+    de.add_argument("--format", default=None, help="kitti, av2, nuscenes, pcd, npy, bin (default: infer)")
+    de.add_argument("--checkpoint", default="cpu")
+    de.add_argument("--device", default="cpu")
+    de.add_argument("--score-thresh", type=float, default=0.0)
+    de.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    de.add_argument("--png", default=None, help="write a bird's-eye view here")
+
+    be = sub.add_parser("bench", help="latency and range benchmarks")
+    bsub = be.add_subparsers(dest="bench", required=True)
+    la = bsub.add_parser("latency", help="per-stage latency of one model on one cloud")
+    la.add_argument("--preset", default="cpu")
+    la.add_argument("--checkpoint", default=None, help="default: the preset's shipped weights")
+    la.add_argument("--input", default=None, help="point-cloud file (default: AV2 fixture or a sim frame)")
+    la.add_argument("--format", default=None)
+    la.add_argument("--runs", type=int, default=10)
+    la.add_argument("--warmup", type=int, default=2)
+    la.add_argument("--device", default="cpu")
+    la.add_argument("--threads", type=int, default=None)
+    la.add_argument("--json", default=None)
+    bsub.add_parser("range", help="FSD vs dense counterpart across perception ranges", add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:2] == ["bench", "range"]:
+        from fsd.bench_range import main as bench_range_main
+
+        return bench_range_main(argv[2:])
     args = build_parser().parse_args(argv)
-    print(f"fsd {args.command}: not implemented yet", file=sys.stderr)
+    if args.command == "train":
+        from fsd.tasks import run_train
+
+        path = run_train(args)
+        print(f"checkpoint: {path}")
+        return 0
+    if args.command == "eval":
+        from fsd.tasks import run_eval
+
+        result, table = run_eval(args.checkpoint, args.data, args.frames, args.device, args.batch_size)
+        print(table)
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=2))
+        return 0
+    if args.command == "detect":
+        from fsd.tasks import run_detect
+
+        print(run_detect(args))
+        return 0
+    if args.command == "bench" and args.bench == "latency":
+        from fsd.bench_latency import run_latency
+
+        result = run_latency(args)
+        text = json.dumps(result, indent=2)
+        if args.json:
+            Path(args.json).write_text(text)
+        print(text)
+        return 0
     return 2
 
 

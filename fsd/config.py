@@ -85,6 +85,7 @@ class CorrectionConfig:
     head_hidden: int = 256
     pos_iou: tuple[float, ...] = (0.5, 0.5, 0.5, 0.35, 0.35)  # proposal positive if 3D IoU >= this
     max_proposals: int = 300  # per frame, after stage-1 NMS at test
+    train_proposals: int = 256  # per frame in training, by stage-1 score (jittered ground truth is added)
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,9 @@ CPU = FSDConfig(
     head=HeadConfig(hidden=(64, 64)),
     grouping=GroupingConfig(max_fg_per_class=4000, max_groups=200, warmup_steps=300, buffer_steps=600),
     sir=SIRConfig(width=64, head_hidden=128),
-    correction=CorrectionConfig(width=64, num_layers=6, head_hidden=128, max_proposals=150),
+    correction=CorrectionConfig(
+        width=64, num_layers=6, head_hidden=128, max_proposals=150, train_proposals=48, max_points_per_box=128
+    ),
 )
 
 TINY = FSDConfig(
@@ -150,7 +153,9 @@ TINY = FSDConfig(
     head=HeadConfig(hidden=(32, 32)),
     grouping=GroupingConfig(max_fg_per_class=2000, max_groups=100, warmup_steps=20, buffer_steps=20),
     sir=SIRConfig(width=32, head_hidden=64),
-    correction=CorrectionConfig(width=32, num_layers=2, head_hidden=64, max_proposals=100),
+    correction=CorrectionConfig(
+        width=32, num_layers=2, head_hidden=64, max_proposals=100, train_proposals=32
+    ),
 )
 
 PRESETS: dict[str, FSDConfig] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}

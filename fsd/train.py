@@ -102,6 +102,8 @@ def train(
     resume: bool = True,
     stop_after: int | None = None,
     progress: bool = True,
+    preset_name: str | None = None,
+    model_factory: Callable[[FSDConfig], nn.Module] | None = None,
 ) -> Path:
     """Train FSD; frame_source(index, rng) gives an (augmented) training frame. Returns the last checkpoint.
 
@@ -110,7 +112,7 @@ def train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = PRESETS[preset] if isinstance(preset, str) else preset
-    preset_name = preset if isinstance(preset, str) else "custom"
+    preset_name = preset_name or (preset if isinstance(preset, str) else "custom")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank, world = 0, 1
     if distributed:
@@ -120,7 +122,7 @@ def train(
             device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
             torch.cuda.set_device(device)
     torch.manual_seed(tcfg.seed)
-    model = FSD(cfg).to(device)
+    model = (model_factory or FSD)(cfg).to(device)
     opt = torch.optim.AdamW(param_groups(model, tcfg.weight_decay), lr=tcfg.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt,
@@ -175,7 +177,7 @@ def train(
         scaler.step(opt)
         scaler.update()
         sched.step()
-        terms = {k: float(v) for k, v in output.losses.items()}
+        terms = {k: float(v.detach()) for k, v in output.losses.items()}
         if rank == 0:
             bar.update(step, terms)
             if step % tcfg.log_every == 0 or step == tcfg.steps:

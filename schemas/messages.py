@@ -94,9 +94,13 @@ class FrameTimingV1(_Wire):
     """Worker-side timing of one cloud up to the moment its detections were ready (all milliseconds)."""
 
     decode_ms: float = Field(ge=0.0, description="msgpack decode and validation, ms.")
-    queue_ms: float = Field(ge=0.0, description="Wait from receipt until the batch containing it started, ms.")
+    queue_ms: float = Field(
+        ge=0.0, description="Wait from receipt until the batch containing it started, ms."
+    )
     batch_size: int = Field(ge=1, description="Number of clouds inferred together with this one.")
-    infer_ms: float = Field(ge=0.0, description="Model time of the whole batch (pre- and post-processing), ms.")
+    infer_ms: float = Field(
+        ge=0.0, description="Model time of the whole batch (pre- and post-processing), ms."
+    )
 
 
 class DetectionsV1(_Wire):
@@ -127,7 +131,9 @@ class LatencyV1(_Wire):
     batch_size: int = Field(ge=1, description="Number of clouds inferred together with this one.")
     infer_ms: float = Field(ge=0.0, description="Model time of the whole batch, ms.")
     publish_ms: float = Field(ge=0.0, description="Encoding and zenoh put of the DetectionsV1, ms.")
-    service_ms: float = Field(ge=0.0, description="Receipt of the cloud to its detections being published, ms.")
+    service_ms: float = Field(
+        ge=0.0, description="Receipt of the cloud to its detections being published, ms."
+    )
     age_ms: float = Field(
         description="End-to-end age: wall clock at publish minus the cloud's stamp_ns, ms (needs synced clocks)."
     )
@@ -140,8 +146,12 @@ class SensorStatsV1(_Wire):
     key: str = Field(description="Last zenoh key the sensor's clouds arrived on.")
     received: int = Field(ge=0, description="Messages that arrived on the sensor's key.")
     processed: int = Field(ge=0, description="Clouds whose DetectionsV1 was published.")
-    dropped: int = Field(ge=0, description="Valid clouds replaced by a newer one before inference (latest-wins).")
-    rejected: int = Field(ge=0, description="Messages refused with an ErrorV1 (malformed, over a limit, ...).")
+    dropped: int = Field(
+        ge=0, description="Valid clouds replaced by a newer one before inference (latest-wins)."
+    )
+    rejected: int = Field(
+        ge=0, description="Messages refused with an ErrorV1 (malformed, over a limit, ...)."
+    )
     queue_depth: int = Field(ge=0, description="Clouds waiting in the sensor's inbox now.")
     in_flight: int = Field(ge=0, description="Clouds taken from the inbox whose detections are not out yet.")
     last_seq: int | None = Field(None, description="seq of the last processed cloud, None before the first.")
@@ -161,14 +171,18 @@ class ErrorV1(_Wire):
     seq: int | None = Field(None, description="seq of the message if its header could be read.")
     code: ErrorCode = Field(description="Category of the problem.")
     field: str | None = Field(None, description="Name of the offending field, e.g. 'points' or 'num_points'.")
-    limit: str | None = Field(None, description="The limit or expectation broken, e.g. 'num_points <= 2000000'.")
+    limit: str | None = Field(
+        None, description="The limit or expectation broken, e.g. 'num_points <= 2000000'."
+    )
     reason: str = Field(description="Human-readable explanation a user can act on.")
 
 
 class DiagnosticV1(_Wire):
     """Autoware-style processing-time diagnostic of the worker."""
 
-    level: DiagnosticLevel = Field(description="ok, warn (last processing over threshold) or error (sustained).")
+    level: DiagnosticLevel = Field(
+        description="ok, warn (last processing over threshold) or error (sustained)."
+    )
     message: str = Field(description="Why the level is what it is.")
     last_processing_ms: float | None = Field(None, description="Model time of the last batch, ms.")
     warn_threshold_ms: float = Field(gt=0.0, description="Processing time above which the level is warn, ms.")

@@ -13,11 +13,16 @@ from service.settings import StartupError
 def _zenoh_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh (flags override FSD_* environment variables)")
     g.add_argument("--mode", choices=["peer", "client", "router"], help="session mode (default peer)")
-    g.add_argument("--listen", action="append", help="endpoint to listen on, repeatable (e.g. tcp/127.0.0.1:7447)")
+    g.add_argument(
+        "--listen", action="append", help="endpoint to listen on, repeatable (e.g. tcp/127.0.0.1:7447)"
+    )
     g.add_argument("--connect", action="append", help="endpoint to connect to, repeatable")
     g.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file used as the base")
     g.add_argument(
-        "--multicast-scouting", action="store_true", default=None, help="enable UDP multicast scouting (off by default)"
+        "--multicast-scouting",
+        action="store_true",
+        default=None,
+        help="enable UDP multicast scouting (off by default)",
     )
 
 
@@ -48,20 +53,37 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--nonfinite", choices=["reject", "drop"], help="NaN/Inf policy (default reject)")
     run.add_argument("--health-period-s", type=float, help="health publication period, s (default 1)")
     run.add_argument("--warn-processing-ms", type=float, help="diagnostic warn threshold, ms (default 200)")
-    run.add_argument("--error-after-ms", type=float, help="sustained-over time before error, ms (default 1000)")
+    run.add_argument(
+        "--error-after-ms", type=float, help="sustained-over time before error, ms (default 1000)"
+    )
     run.add_argument("--drain-timeout-s", type=float, help="SIGTERM drain timeout, s (default 10)")
     run.add_argument("--warmup-points", type=int, help="points of the warm-up cloud (default 20000, 0: skip)")
-    run.add_argument("--sensors", help='per-sensor settings as JSON, e.g. \'[{"sensor_id":"kitti","z_offset":1.73}]\'')
-    run.add_argument("--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch")
+    run.add_argument(
+        "--sensors", help='per-sensor settings as JSON, e.g. \'[{"sensor_id":"kitti","z_offset":1.73}]\''
+    )
+    run.add_argument(
+        "--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch"
+    )
 
-    pub = sub.add_parser("publish", help="publish point clouds (simulated or from files), BLOCK congestion control")
+    pub = sub.add_parser(
+        "publish", help="publish point clouds (simulated or from files), BLOCK congestion control"
+    )
     _zenoh_flags(pub)
     pub.add_argument("--source", choices=["sim", "files"], default="sim")
     pub.add_argument("--sensor", action="append", help="sensor id, repeatable (default: front)")
-    pub.add_argument("--files", nargs="+", type=Path, default=[], help="KITTI .bin / AV2 .feather / nuScenes / .pcd / .npy")
+    pub.add_argument(
+        "--files", nargs="+", type=Path, default=[], help="KITTI .bin / AV2 .feather / nuScenes / .pcd / .npy"
+    )
     pub.add_argument("--format", dest="fmt", help="file format (default: inferred)")
-    pub.add_argument("--frame", choices=["canonical", "sensor"], default="canonical", help="publish canonical or sensor-frame points")
-    pub.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor (0: as fast as possible)")
+    pub.add_argument(
+        "--frame",
+        choices=["canonical", "sensor"],
+        default="canonical",
+        help="publish canonical or sensor-frame points",
+    )
+    pub.add_argument(
+        "--rate", type=float, default=10.0, help="sweeps per second per sensor (0: as fast as possible)"
+    )
     pub.add_argument("--count", type=int, default=0, help="sweeps per sensor (0: until interrupted)")
     pub.add_argument("--seed", type=int, default=0, help="simulator seed")
     pub.add_argument("--max-points", type=int, help="subsample each cloud to at most this many points")
@@ -83,9 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--frames", type=int, default=30, help="sweeps per sensor to publish")
     demo.add_argument("--sensors", type=int, default=1, help="number of simulated sensors")
     demo.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor")
-    demo.add_argument("--checkpoint", default="cpu", help="checkpoint path or preset (default: shipped 'cpu')")
+    demo.add_argument(
+        "--checkpoint", default="cpu", help="checkpoint path or preset (default: shipped 'cpu')"
+    )
     demo.add_argument("--device", default="cpu")
-    demo.add_argument("--max-points", type=int, help="subsample each simulated cloud to at most this many points")
+    demo.add_argument(
+        "--max-points", type=int, help="subsample each simulated cloud to at most this many points"
+    )
     demo.add_argument("--port", type=int, help="loopback port for the worker (default: a free one)")
     demo.add_argument("--quiet", action="store_true", help="print only the summary")
     return parser

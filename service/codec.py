@@ -9,7 +9,6 @@ field and the limit, and converts into an ``ErrorV1``.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -167,9 +166,7 @@ def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> Decoded
         raise reject("dtype", f"dtype {dtype!r} is not supported", "dtype", "dtype == 'float32'")
     num_points = raw.get("num_points")
     if isinstance(num_points, int) and not isinstance(num_points, bool) and num_points > limits.max_points:
-        raise reject(
-            "limit", f"{num_points} points", "num_points", f"num_points <= {limits.max_points}"
-        )
+        raise reject("limit", f"{num_points} points", "num_points", f"num_points <= {limits.max_points}")
     try:
         msg = PointCloudV1.model_validate(raw)
     except ValidationError as exc:
@@ -204,9 +201,7 @@ def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> Decoded
 
 def _finite_rows(points: np.ndarray) -> np.ndarray | None:
     """Mask [N] bool of rows without NaN/Inf, or None when every value is finite (the fast common case)."""
-    if points.size == 0:
+    finite = np.isfinite(points)  # [N, F]
+    if finite.all():
         return None
-    total = float(np.add.reduce(points, axis=None, dtype=np.float64))
-    if math.isfinite(total):
-        return None  # a sum of finite float32 values in float64 cannot overflow for any N we accept
-    return np.isfinite(points).all(axis=1)
+    return finite.all(axis=1)

@@ -36,7 +36,9 @@ def detections_message(
     labels = np.asarray(det.labels, dtype=np.int64)[order].tolist()
     names = tuple(det.class_names)
     out = tuple(
-        BoxV1(label=names[lab], label_id=lab, score=s, x=b[0], y=b[1], z=b[2], l=b[3], w=b[4], h=b[5], yaw=b[6])
+        BoxV1(
+            label=names[lab], label_id=lab, score=s, x=b[0], y=b[1], z=b[2], l=b[3], w=b[4], h=b[5], yaw=b[6]
+        )
         for b, s, lab in zip(boxes, scores, labels, strict=True)
     )
     return DetectionsV1(
@@ -56,7 +58,9 @@ def detections_from_message(msg: DetectionsV1) -> Detections:
     """fsd.Detections (boxes [M, 7] float32, scores [M], labels [M] int64) back from a DetectionsV1."""
     from fsd.structures import Detections
 
-    boxes = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in msg.boxes], dtype=np.float32).reshape(-1, 7)
+    boxes = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in msg.boxes], dtype=np.float32).reshape(
+        -1, 7
+    )
     scores = np.array([b.score for b in msg.boxes], dtype=np.float32)
     labels = np.array([b.label_id for b in msg.boxes], dtype=np.int64)
     return Detections(boxes, scores, labels, tuple(msg.class_names))

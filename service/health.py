@@ -75,7 +75,9 @@ class ProcessingDiagnostic:
 class Monitor:
     """Thread-safe state of one worker: lifecycle, counters per sensor, diagnostic, last error."""
 
-    def __init__(self, worker_id: str, warn_ms: float, error_after_ms: float, max_batch: int, max_wait_ms: float):
+    def __init__(
+        self, worker_id: str, warn_ms: float, error_after_ms: float, max_batch: int, max_wait_ms: float
+    ):
         self.worker_id = worker_id
         self.max_batch = max_batch
         self.max_wait_ms = max_wait_ms
@@ -111,24 +113,26 @@ class Monitor:
         counters.key = key
         return counters
 
-    def received(self, sensor_id: str, key: str) -> None:
-        """A message arrived (counted before it is decoded)."""
-        with self._lock:
-            self._get(sensor_id, key).received += 1
-
-    def rejected(self, sensor_id: str, key: str, error: ErrorV1, queued: bool = False) -> None:
-        """A message was refused; queued tells whether it had been counted as in flight."""
+    def rejected(self, sensor_id: str, key: str, error: ErrorV1, in_flight: bool = False) -> None:
+        """A message was refused: on arrival (counted as received now) or by the model (it was in flight)."""
         with self._lock:
             counters = self._get(sensor_id, key)
             counters.rejected += 1
-            if queued:
+            if in_flight:
                 counters.in_flight -= 1
+            else:
+                counters.received += 1
             self.last_error = error
 
     def queued(self, sensor_id: str, key: str, displaced: bool) -> None:
-        """A valid cloud entered the inbox; displaced tells whether it pushed an older one out."""
+        """A valid cloud arrived and entered the inbox; displaced tells whether it pushed an older one out.
+
+        Call it under the inbox's lock (``LatestInbox.put(on_put=...)``) so a health snapshot never sees a
+        cloud taken from the inbox before it was counted as queued.
+        """
         with self._lock:
             counters = self._get(sensor_id, key)
+            counters.received += 1
             if displaced:
                 counters.dropped += 1
             else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -26,12 +27,17 @@ class LatestInbox(Generic[T]):
         self._cond = threading.Condition()
         self._closed = False
 
-    def put(self, sensor_id: str, item: T) -> T | None:
-        """Queue item for sensor_id; returns the item it displaced (dropped), if any. Never blocks."""
+    def put(self, sensor_id: str, item: T, on_put: Callable[[T | None], None] | None = None) -> T | None:
+        """Queue item for sensor_id; returns the item it displaced (dropped), if any. Never blocks.
+
+        on_put(displaced) runs under the inbox lock, before any taker can see the item (for counting).
+        """
         with self._cond:
             queue = self._queues.setdefault(sensor_id, deque())
             dropped = queue.popleft()[1] if len(queue) >= self.depth else None
             queue.append((time.monotonic_ns(), item))
+            if on_put is not None:
+                on_put(dropped)
             self._cond.notify()
         return dropped
 
@@ -44,23 +50,27 @@ class LatestInbox(Generic[T]):
         with self._cond:
             return sum(len(q) for q in self._queues.values())
 
-    def take(self, max_items: int) -> list[tuple[str, T]]:
-        """Remove up to max_items (sensor_id, item) pairs, oldest arrival first; never waits."""
+    def take(self, max_items: int, exclude: frozenset[str] | set[str] = frozenset()) -> list[tuple[str, T]]:
+        """Remove up to max_items (sensor_id, item) pairs, oldest arrival first, skipping sensors in exclude."""
         out: list[tuple[str, T]] = []
         with self._cond:
             while len(out) < max_items:
-                heads = [(q[0][0], sid) for sid, q in self._queues.items() if q]
+                heads = [(q[0][0], sid) for sid, q in self._queues.items() if q and sid not in exclude]
                 if not heads:
                     break
                 _, sid = min(heads)
                 out.append((sid, self._queues[sid].popleft()[1]))
         return out
 
-    def wait(self, timeout_s: float) -> bool:
-        """Wait until something is queued or the inbox is closed; returns whether items are waiting."""
+    def wait(self, timeout_s: float, exclude: frozenset[str] | set[str] = frozenset()) -> bool:
+        """Wait until a sensor outside exclude has an item or the inbox is closed; returns whether one has."""
+
+        def ready() -> bool:
+            return any(q for sid, q in self._queues.items() if sid not in exclude)
+
         with self._cond:
-            self._cond.wait_for(lambda: self._closed or any(self._queues.values()), timeout=timeout_s)
-            return any(self._queues.values())
+            self._cond.wait_for(lambda: self._closed or ready(), timeout=timeout_s)
+            return ready()
 
     def close(self) -> None:
         """Wake every waiter (used when the worker drains)."""
@@ -73,18 +83,34 @@ class LatestInbox(Generic[T]):
         return self.take(1 << 30)
 
 
-def collect_batch(inbox: LatestInbox[T], max_batch: int, max_wait_s: float, poll_s: float = 0.1) -> list:
+def collect_batch(
+    inbox: LatestInbox[T], max_batch: int, max_wait_s: float, poll_s: float = 0.1, one_per_sensor: bool = True
+) -> list:
     """Micro-batching: wait up to poll_s for a first cloud, then up to max_wait_s for more, up to max_batch.
 
-    Returns a list of (sensor_id, item), empty when nothing arrived within poll_s.
+    With one_per_sensor (the latest-wins default) a batch holds at most one cloud per sensor: a newer cloud
+    of a sensor already in the batch stays in the inbox for the next batch (where an even newer one may
+    replace it) instead of riding along with its stale predecessor. Returns (sensor_id, item) pairs,
+    empty when nothing arrived within poll_s.
     """
     if not inbox.wait(poll_s):
         return []
-    batch = inbox.take(max_batch)
+    batch: list = []
     deadline = time.monotonic() + max_wait_s
-    while len(batch) < max_batch:
+    while True:
+        if one_per_sensor:
+            exclude = {sid for sid, _ in batch}
+            for _ in range(max_batch - len(batch)):
+                got = inbox.take(1, exclude)
+                if not got:
+                    break
+                batch.extend(got)
+                exclude.add(got[0][0])
+        else:
+            exclude = set()
+            batch.extend(inbox.take(max_batch - len(batch)))
         left = deadline - time.monotonic()
-        if left <= 0 or not inbox.wait(left):
-            break
-        batch.extend(inbox.take(max_batch - len(batch)))
-    return batch
+        if len(batch) >= max_batch or left <= 0:
+            return batch
+        if not inbox.wait(left, {sid for sid, _ in batch} if one_per_sensor else frozenset()):
+            return batch

@@ -40,14 +40,17 @@ def model_points(points: np.ndarray, fields: tuple[str, ...], transform: SensorT
     Columns are picked by name (intensity is 0 when absent), intensity is scaled and clipped to [0, 1],
     and xyz is moved by ``canonical_from_sensor``. Always returns a new writable array.
     """
-    idx = [fields.index(name) for name in ("x", "y", "z")]
-    out = np.zeros((len(points), 4), dtype=np.float32)  # [N, 4]
-    out[:, :3] = points[:, idx]
-    if "intensity" in fields:
-        out[:, 3] = points[:, fields.index("intensity")]
-        if transform.intensity_scale != 1.0:
-            out[:, 3] *= np.float32(transform.intensity_scale)
-        np.clip(out[:, 3], 0.0, 1.0, out=out[:, 3])
+    out = np.empty((len(points), 4), dtype=np.float32)  # [N, 4]
+    if fields[:4] == ("x", "y", "z", "intensity"):
+        out[:] = points[:, :4]  # the common layout: one contiguous copy
+    else:
+        for j, name in enumerate(("x", "y", "z")):
+            out[:, j] = points[:, fields.index(name)]
+        out[:, 3] = points[:, fields.index("intensity")] if "intensity" in fields else 0.0
+    intensity = out[:, 3]
+    if transform.intensity_scale != 1.0:
+        intensity *= np.float32(transform.intensity_scale)
+    np.clip(intensity, 0.0, 1.0, out=intensity)
     if not transform.is_identity and len(out):
         rot = transform.canonical_from_sensor[:3, :3]
         shift = transform.canonical_from_sensor[:3, 3]

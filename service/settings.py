@@ -34,7 +34,6 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from service.codec import CodecLimits
 
 
-
 class StartupError(RuntimeError):
     """The service cannot start: bad configuration, missing checkpoint, unreachable router. Says what to fix."""
 
@@ -55,12 +54,33 @@ class SensorSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     sensor_id: str | None = Field(None, description="Exact sensor id this entry applies to, e.g. 'front'.")
-    key: str | None = Field(None, description="zenoh key expression this entry applies to, e.g. 'lidar/kitti*/**'.")
-    z_offset: float = Field(0.0, description="Metres added to z (after the extrinsic): sensor height for KITTI.")
-    canonical_from_sensor: tuple[tuple[float, float, float, float], ...] | None = Field(
-        None, description="Optional 4 x 4 rigid transform, row-major, from the sensor frame to the canonical one."
+    key: str | None = Field(
+        None, description="zenoh key expression this entry applies to, e.g. 'lidar/kitti*/**'."
     )
-    intensity_scale: float = Field(1.0, gt=0.0, description="Factor mapping the sensor's intensity to [0, 1].")
+    z_offset: float = Field(
+        0.0, description="Metres added to z (after the extrinsic): sensor height for KITTI."
+    )
+    canonical_from_sensor: tuple[tuple[float, float, float, float], ...] | None = Field(
+        None,
+        description="Optional 4 x 4 rigid transform, row-major, from the sensor frame to the canonical one.",
+    )
+    intensity_scale: float = Field(
+        1.0, gt=0.0, description="Factor mapping the sensor's intensity to [0, 1]."
+    )
+
+    @field_validator("key")
+    @classmethod
+    def _valid_key(cls, value: str | None) -> str | None:
+        if value is not None:
+            import zenoh
+
+            try:
+                zenoh.KeyExpr(value)
+            except zenoh.ZError as exc:
+                raise ValueError(
+                    f"{value!r} is not a zenoh key expression (use '$*' inside a chunk): {exc}"
+                ) from None
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> SensorSettings:
@@ -99,8 +119,12 @@ class ZenohSettings(BaseSettings):
     listen: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Endpoints to listen on."
     )
-    connect: Annotated[list[str], NoDecode] = Field(default_factory=list, description="Endpoints to connect to.")
-    multicast_scouting: bool = Field(False, description="Enable UDP multicast scouting (off unless asked for).")
+    connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Endpoints to connect to."
+    )
+    multicast_scouting: bool = Field(
+        False, description="Enable UDP multicast scouting (off unless asked for)."
+    )
     zenoh_config: Path | None = Field(
         None,
         validation_alias=AliasChoices("zenoh_config", "FSD_ZENOH_CONFIG", "ZENOH_CONFIG"),
@@ -136,7 +160,9 @@ class WorkerSettings(ZenohSettings):
     latency_key: str = Field("fsd/latency", description="Where LatencyV1 are published.")
     health_key: str = Field("fsd/health", description="Where HealthV1 is published; queryable at <key>/<id>.")
     errors_key: str = Field("fsd/errors", description="Where ErrorV1 are published.")
-    checkpoint: str = Field("cpu", description="Checkpoint path (*.pt) or preset name ('cpu', 'paper', 'tiny').")
+    checkpoint: str = Field(
+        "cpu", description="Checkpoint path (*.pt) or preset name ('cpu', 'paper', 'tiny')."
+    )
     device: str = Field("cpu", description="Torch device: 'cpu', 'cuda', 'cuda:1', ...")
     max_batch: int = Field(4, ge=1, le=64, description="Largest number of clouds inferred together.")
     max_wait_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="Longest wait to fill a batch, ms.")
@@ -146,7 +172,9 @@ class WorkerSettings(ZenohSettings):
     max_bytes: int = Field(128 * 1024 * 1024, ge=1024, description="Largest accepted payload, bytes.")
     nonfinite: Literal["reject", "drop"] = Field("reject", description="NaN/Inf policy: reject or drop rows.")
     health_period_s: float = Field(1.0, gt=0.0, description="Period of HealthV1 publication, s.")
-    warn_processing_ms: float = Field(200.0, gt=0.0, description="Processing time over which health warns, ms.")
+    warn_processing_ms: float = Field(
+        200.0, gt=0.0, description="Processing time over which health warns, ms."
+    )
     error_after_ms: float = Field(
         1000.0, gt=0.0, description="How long processing must stay over the threshold before error, ms."
     )
@@ -162,7 +190,9 @@ class WorkerSettings(ZenohSettings):
     def _checkpoint_exists(cls, value: str) -> str:
         looks_like_path = "/" in value or "." in value or "\\" in value
         if looks_like_path and not Path(value).expanduser().is_file():
-            raise ValueError(f"checkpoint file {value!r} does not exist (or pass a preset name such as 'cpu')")
+            raise ValueError(
+                f"checkpoint file {value!r} does not exist (or pass a preset name such as 'cpu')"
+            )
         return value
 
     @field_validator("device")
@@ -186,7 +216,9 @@ class ClientSettings(ZenohSettings):
 
     model_config = SettingsConfigDict(env_prefix="FSD_CLIENT_", extra="forbid", frozen=True)
 
-    listen: Annotated[list[str], NoDecode] = Field(default_factory=list, description="Endpoints to listen on.")
+    listen: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Endpoints to listen on."
+    )
     connect: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Endpoints to connect to."
     )

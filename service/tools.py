@@ -13,7 +13,6 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, TextIO
@@ -129,7 +128,10 @@ def publish_clouds(
     }
     if wait_subscriber_s > 0 and not wait_matching(list(pubs.values()), wait_subscriber_s):
         if log:
-            print(f"fsd-service publish: no subscriber after {wait_subscriber_s:g} s; publishing anyway", file=log)
+            print(
+                f"fsd-service publish: no subscriber after {wait_subscriber_s:g} s; publishing anyway",
+                file=log,
+            )
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
     cycles = {sid: itertools.cycle(fr) for sid, fr in frames.items()}
     sent = dict.fromkeys(frames, 0)
@@ -179,11 +181,16 @@ def run_publish(
         shared = file_frames(files, fmt, frame)
         frames = dict.fromkeys(sensors, shared)
     sizes = {sid: int(np.mean([len(f.points) for f in fr])) for sid, fr in frames.items()}
-    print(f"fsd-service publish: sensors {sizes} (mean points), {rate_hz:g} Hz, count {count or 'inf'}", file=sys.stderr)
+    print(
+        f"fsd-service publish: sensors {sizes} (mean points), {rate_hz:g} Hz, count {count or 'inf'}",
+        file=sys.stderr,
+    )
     stop = threading.Event()
     _stop_on_signals(stop)
     with open_session(settings) as session:
-        report = publish_clouds(session, frames, rate_hz, count, wait_subscriber_s=wait_subscriber_s, stop=stop)
+        report = publish_clouds(
+            session, frames, rate_hz, count, wait_subscriber_s=wait_subscriber_s, stop=stop
+        )
     print(
         f"fsd-service publish: sent {report.sent}; put p50 {report.put_ms_p50:.2f} ms, max {report.put_ms_max:.2f} ms",
         file=sys.stderr,
@@ -245,21 +252,23 @@ def format_detections(msg: DetectionsV1, latency: LatencyV1 | None = None) -> st
     classes = " ".join(f"{k}:{v}" for k, v in sorted(counts.items())) or "-"
     age = f"{latency.age_ms:8.1f}" if latency is not None else "       -"
     t = msg.timing
-    return (
-        f"{msg.sensor_id:<10} {msg.seq:>6} {len(msg.boxes):>5}  {age} {t.infer_ms:8.1f} {t.batch_size:>5}  {classes}"
-    )
+    return f"{msg.sensor_id:<10} {msg.seq:>6} {len(msg.boxes):>5}  {age} {t.infer_ms:8.1f} {t.batch_size:>5}  {classes}"
 
 
 def format_health(msg: HealthV1) -> str:
     """One line for a HealthV1."""
-    totals = {k: sum(getattr(s, k) for s in msg.sensors) for k in ("received", "processed", "dropped", "rejected")}
+    totals = {
+        k: sum(getattr(s, k) for s in msg.sensors) for k in ("received", "processed", "dropped", "rejected")
+    }
     return (
         f"[health] {msg.worker_id} {msg.state}/{msg.diagnostic.level} up {msg.uptime_s:.0f}s "
         f"recv {totals['received']} proc {totals['processed']} drop {totals['dropped']} rej {totals['rejected']}"
     )
 
 
-def run_echo(settings: ClientSettings, count: int, duration_s: float, show_health: bool, out: TextIO = sys.stdout) -> int:
+def run_echo(
+    settings: ClientSettings, count: int, duration_s: float, show_health: bool, out: TextIO = sys.stdout
+) -> int:
     """``fsd-service echo``: print a live table of detections (+ health, errors) until count or duration."""
     stop = threading.Event()
     _stop_on_signals(stop)
@@ -268,24 +277,33 @@ def run_echo(settings: ClientSettings, count: int, duration_s: float, show_healt
         listener = OutputListener(session)
         print(header, file=out, flush=True)
         seen = 0
-        pending_det: dict[tuple[str, int], DetectionsV1] = {}
+        pending: dict = {}
         deadline = time.monotonic() + duration_s if duration_s > 0 else float("inf")
         while not stop.is_set() and time.monotonic() < deadline and not (count and seen >= count):
             item = listener.get(0.2)
             if item is None:
                 continue
             kind, msg = item
-            if kind == "detections":
-                pending_det[(msg.sensor_id, msg.seq)] = msg
-            elif kind == "latency":
-                det = pending_det.pop((msg.sensor_id, msg.seq), None)
-                if det is not None:
-                    print(format_detections(det, msg), file=out, flush=True)
-                    seen += 1
+            if kind in ("detections", "latency"):
+                # the two streams are separate publishers: pair them in whichever order they arrive
+                ident = (msg.sensor_id, msg.seq)
+                other = pending.pop((ident, "latency" if kind == "detections" else "detections"), None)
+                if other is None:
+                    pending[(ident, kind)] = msg
+                    if len(pending) > 1000:
+                        pending.pop(next(iter(pending)))
+                    continue
+                det, lat = (msg, other) if kind == "detections" else (other, msg)
+                print(format_detections(det, lat), file=out, flush=True)
+                seen += 1
             elif kind == "health" and show_health:
                 print(format_health(msg), file=out, flush=True)
             elif kind == "errors":
-                print(f"[error] {msg.key} {msg.code} {msg.field}: {msg.reason} (limit: {msg.limit})", file=out, flush=True)
+                print(
+                    f"[error] {msg.key} {msg.code} {msg.field}: {msg.reason} (limit: {msg.limit})",
+                    file=out,
+                    flush=True,
+                )
             elif kind == "invalid":
                 print(f"[invalid] {msg}", file=out, flush=True)
         listener.close()
@@ -295,7 +313,9 @@ def run_echo(settings: ClientSettings, count: int, duration_s: float, show_healt
 # ------------------------------------------------------------------------------------------------- health
 
 
-def query_health(session: zenoh.Session, worker_id: str | None, timeout_s: float, health_key: str = "fsd/health") -> list[HealthV1]:
+def query_health(
+    session: zenoh.Session, worker_id: str | None, timeout_s: float, health_key: str = "fsd/health"
+) -> list[HealthV1]:
     """HealthV1 of every worker answering ``<health_key>/<worker_id or *>``, retried until timeout_s."""
     selector = f"{health_key}/{worker_id or '*'}"
     deadline = time.monotonic() + timeout_s
@@ -313,7 +333,9 @@ def query_health(session: zenoh.Session, worker_id: str | None, timeout_s: float
         time.sleep(0.1)
 
 
-def run_health(settings: ClientSettings, worker_id: str | None, timeout_s: float, as_json: bool, out: TextIO = sys.stdout) -> int:
+def run_health(
+    settings: ClientSettings, worker_id: str | None, timeout_s: float, as_json: bool, out: TextIO = sys.stdout
+) -> int:
     """``fsd-service health``: exit 0 only when a (the) worker answers and is ready."""
     with open_session(settings) as session:
         replies = query_health(session, worker_id, timeout_s)

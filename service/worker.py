@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from schemas import ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
+from schemas import DetectionsV1, ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
 from service.codec import CloudRejected, DecodedCloud, decode_cloud
 from service.convert import detections_message, model_info
 from service.health import Monitor
@@ -51,8 +51,7 @@ class _Result:
 
     sensor_id: str
     inbound: _Inbound
-    message: object  # DetectionsV1
-    batch_started_ns: int
+    message: DetectionsV1
 
 
 class Worker:
@@ -132,9 +131,8 @@ class Worker:
         predictor = self._threads[1]
         predictor.join(max(0.0, deadline - time.monotonic()))
         drained = not predictor.is_alive()
-        if not drained:
-            leftover = [sid for sid, _ in self._inbox.clear()]
-            self.monitor.discarded(leftover)
+        # Clouds still queued (drain timed out, or a callback finished after intake stopped) count as dropped.
+        self.monitor.discarded([sid for sid, _ in self._inbox.clear()])
         self._outbox.put(("stop", None))
         self._threads[0].join(max(1.0, deadline - time.monotonic()))
         self.monitor.set_state("stopped")
@@ -176,15 +174,13 @@ class Worker:
         if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
             self._reject_unknown(key, sensor_id)
             return
-        self.monitor.received(sensor_id, key)
         try:
             cloud = decode_cloud(sample.payload.to_bytes(), self._limits)
         except CloudRejected as exc:
             self._reject(key, sensor_id, exc.to_error(key, self.settings.worker_id, sensor_id))
             return
         inbound = _Inbound(key, cloud, t0, (time.monotonic_ns() - t0) / 1e6)
-        displaced = self._inbox.put(sensor_id, inbound)
-        self.monitor.queued(sensor_id, key, displaced is not None)
+        self._inbox.put(sensor_id, inbound, lambda d: self.monitor.queued(sensor_id, key, d is not None))
 
     def _reject_unknown(self, key: str, sensor_id: str) -> None:
         err = ErrorV1(
@@ -200,7 +196,7 @@ class Worker:
         self._queue_error(err)
 
     def _reject(self, key: str, sensor_id: str, err: ErrorV1, in_flight: bool = False) -> None:
-        self.monitor.rejected(sensor_id, key, err, queued=in_flight)
+        self.monitor.rejected(sensor_id, key, err, in_flight=in_flight)
         self._queue_error(err)
 
     def _queue_error(self, err: ErrorV1) -> None:
@@ -226,12 +222,19 @@ class Worker:
             self._outbox.put(("health", None))
             self._predictor.warm_up(self.settings.warmup_points)
         except BaseException as exc:  # reported to start(), which raises it in the main thread
-            self._startup_error = exc if isinstance(exc, StartupError) else StartupError(f"warm-up failed: {exc}")
+            self._startup_error = (
+                exc if isinstance(exc, StartupError) else StartupError(f"warm-up failed: {exc}")
+            )
             return
         self._ready.set()
         max_wait_s = self.settings.max_wait_ms / 1e3
         while True:
-            batch = collect_batch(self._inbox, self.settings.max_batch, max_wait_s)
+            batch = collect_batch(
+                self._inbox,
+                self.settings.max_batch,
+                max_wait_s,
+                one_per_sensor=self.settings.inbox_depth == 1,
+            )
             if batch:
                 self._run_batch(batch)
             elif self._draining.is_set():
@@ -258,9 +261,13 @@ class Worker:
         except Exception as exc:  # the worker keeps serving; each cloud of the batch gets an ErrorV1
             self.monitor.batch_failed(f"{type(exc).__name__}: {exc}")
             for sid, item in batch:
-                err = CloudRejected("inference", f"the model raised {type(exc).__name__}: {exc}", field="points")
+                err = CloudRejected(
+                    "inference", f"the model raised {type(exc).__name__}: {exc}", field="points"
+                )
                 err.seq = item.cloud.msg.seq
-                self._reject(item.key, sid, err.to_error(item.key, self.settings.worker_id, sid), in_flight=True)
+                self._reject(
+                    item.key, sid, err.to_error(item.key, self.settings.worker_id, sid), in_flight=True
+                )
             return
         infer_ms = (time.monotonic_ns() - started_ns) / 1e6
         self.monitor.batch_done(infer_ms)
@@ -273,7 +280,7 @@ class Worker:
                 infer_ms=infer_ms,
             )
             msg = detections_message(det, item.cloud.msg, self.settings.worker_id, model, timing)
-            self._outbox.put(("detections", _Result(sid, item, msg, started_ns)))
+            self._outbox.put(("detections", _Result(sid, item, msg)))
 
     # --------------------------------------------------------------------------------------- outbox thread
     def _outbox_loop(self) -> None:
@@ -344,7 +351,11 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
 
     def on_signal(signum: int, _frame) -> None:
         if stop.is_set():
-            print(f"fsd-service: second signal ({signal.Signals(signum).name}), exiting now", file=log, flush=True)
+            print(
+                f"fsd-service: second signal ({signal.Signals(signum).name}), exiting now",
+                file=log,
+                flush=True,
+            )
             import os
 
             os._exit(130)
@@ -353,7 +364,11 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         worker = Worker(settings, predictor)
-        print(f"fsd-service: worker {settings.worker_id} starting (model {settings.checkpoint!r})", file=log, flush=True)
+        print(
+            f"fsd-service: worker {settings.worker_id} starting (model {settings.checkpoint!r})",
+            file=log,
+            flush=True,
+        )
         worker.start()
         info = worker.monitor.model
         print(
@@ -367,10 +382,15 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         print("fsd-service: draining", file=log, flush=True)
         drained = worker.stop()
         counts = worker.monitor.health().sensors
-        total = {k: sum(getattr(s, k) for s in counts) for k in ("received", "processed", "dropped", "rejected")}
-        print(f"fsd-service: stopped ({'drained' if drained else 'drain timed out'}): {total}", file=log, flush=True)
+        total = {
+            k: sum(getattr(s, k) for s in counts) for k in ("received", "processed", "dropped", "rejected")
+        }
+        print(
+            f"fsd-service: stopped ({'drained' if drained else 'drain timed out'}): {total}",
+            file=log,
+            flush=True,
+        )
         return 0 if drained else 1
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-

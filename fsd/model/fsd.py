@@ -278,7 +278,7 @@ class FSD(nn.Module):
             stage1.batch,
         )
         if targets is not None and self.training:
-            keep = rank_within(batch, scores) < cap
+            keep = rank_within(batch, scores) < self.cfg.correction.train_proposals
             gt = targets.boxes
             noise = torch.randn(len(gt), 7, device=gt.device) * torch.tensor(
                 [0.2, 0.2, 0.1, 0.05, 0.05, 0.05, 0.1], device=gt.device

@@ -36,17 +36,21 @@ def rank_within(keys: Tensor, scores: Tensor) -> Tensor:
 def foreground_mask(
     scores: Tensor, batch_idx: Tensor, cls: int, cfg: GroupingConfig, step: int | None
 ) -> Tensor:
-    """Foreground points of one class [N] bool from sigmoid scores [N]."""
+    """Indices [P] int64 of the foreground points of one class, from sigmoid scores [N].
+
+    At most `max_fg_per_class` per sample are kept (the highest-scoring ones).
+    """
     if step is not None and step < cfg.warmup_steps:
         k = min(cfg.warmup_topk[cls], len(scores))
-        mask = torch.zeros_like(scores, dtype=torch.bool)
-        mask[torch.topk(scores, k).indices] = True
+        idx = torch.topk(scores, k).indices
     else:
         buffer = 0.0
         if step is not None and cfg.buffer_steps > 0:
             buffer = cfg.buffer * max(0.0, 1.0 - (step - cfg.warmup_steps) / cfg.buffer_steps)
-        mask = scores > cfg.score_thresh[cls] + buffer
-    return mask & (rank_within(batch_idx, torch.where(mask, scores, -1.0)) < cfg.max_fg_per_class)
+        idx = torch.nonzero(scores > cfg.score_thresh[cls] + buffer).flatten()
+    if len(idx) > cfg.max_fg_per_class:
+        idx = idx[rank_within(batch_idx[idx], scores[idx]) < cfg.max_fg_per_class]
+    return torch.sort(idx).values
 
 
 def group_class_points(
@@ -84,7 +88,7 @@ def group_points(
     idx_parts, comp_parts, cls_parts, voted_parts = [], [], [], []
     comp_offset = 0
     for c in range(seg_logits.shape[1]):
-        fg = torch.nonzero(foreground_mask(scores[:, c], batch_idx, c, cfg, step)).flatten()  # [P_c]
+        fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step)  # [P_c]
         if len(fg) == 0:
             continue
         voted = xyz[fg] + offsets[fg, c]  # [P_c, 3]

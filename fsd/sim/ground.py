@@ -78,7 +78,9 @@ class HeightField:
             gy = gy + c * ky
         return h, gx, gy
 
-    def intersect(self, origin: np.ndarray, dirs: np.ndarray, max_range: float, newton: int = 4) -> np.ndarray:
+    def intersect(
+        self, origin: np.ndarray, dirs: np.ndarray, max_range: float, newton: int = 4
+    ) -> np.ndarray:
         """First crossing of rays with the ground: t [R] (inf where the ray stays above within max_range).
 
         The root of f(t) = o_z + t d_z - h(o_xy + t d_xy) is bracketed between the planes z = hmax and

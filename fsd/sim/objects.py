@@ -18,7 +18,16 @@ Model = tuple[tuple[float, float, float], list[Part]]
 
 def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, refl: float) -> Part:
     """A box part from its extents."""
-    return ("box", (x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2, (x1 - x0) / 2, (y1 - y0) / 2, (z1 - z0) / 2, refl)
+    return (
+        "box",
+        (x0 + x1) / 2,
+        (y0 + y1) / 2,
+        (z0 + z1) / 2,
+        (x1 - x0) / 2,
+        (y1 - y0) / 2,
+        (z1 - z0) / 2,
+        refl,
+    )
 
 
 def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
@@ -34,40 +43,40 @@ def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
 
 def car(rng: np.random.Generator) -> Model:
     """Passenger car: lower body, glass cabin, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8."""
-    l, w, h = rng.uniform(3.8, 5.2), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)
+    ln, w, h = rng.uniform(3.8, 5.2), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)
     paint = rng.uniform(0.05, 0.8)
     clear = rng.uniform(0.15, 0.3)
     r = rng.uniform(0.3, 0.36)
     over = rng.uniform(0.75, 1.05)
     body_top = clear + (h - clear) * rng.uniform(0.42, 0.6)
-    cab_len = l * rng.uniform(0.45, 0.8)
-    cab_x1 = l / 2 - l * rng.uniform(0.1, 0.3)
-    cab_x0 = max(cab_x1 - cab_len, -l / 2)
+    cab_len = ln * rng.uniform(0.45, 0.8)
+    cab_x1 = ln / 2 - ln * rng.uniform(0.1, 0.3)
+    cab_x0 = max(cab_x1 - cab_len, -ln / 2)
     cab_hw = w / 2 * rng.uniform(0.85, 0.95)
     parts = [
-        _box(-l / 2, l / 2, -w / 2, w / 2, clear, body_top, paint),
+        _box(-ln / 2, ln / 2, -w / 2, w / 2, clear, body_top, paint),
         _box(cab_x0, cab_x1, -cab_hw, cab_hw, body_top, h, rng.uniform(0.05, 0.25)),
     ]
-    parts += _wheels(rng, (l / 2 - over, -l / 2 + over), w, r, 0.11)
-    return (l, w, h), parts
+    parts += _wheels(rng, (ln / 2 - over, -ln / 2 + over), w, r, 0.11)
+    return (ln, w, h), parts
 
 
 def truck(rng: np.random.Generator) -> Model:
     """Box truck: cab at the front, a hollow cargo box behind, wheels; l 8-12, w 2.3-2.6, h 3-4."""
-    l, w, h = rng.uniform(8.0, 12.0), rng.uniform(2.3, 2.6), rng.uniform(3.0, 4.0)
+    ln, w, h = rng.uniform(8.0, 12.0), rng.uniform(2.3, 2.6), rng.uniform(3.0, 4.0)
     cab_len = rng.uniform(1.9, 2.5)
     cab_h = rng.uniform(2.6, min(3.3, h))
     gap = rng.uniform(0.2, 0.5)
     cargo_z0 = rng.uniform(0.9, 1.1)
     cab_hw = w / 2 * rng.uniform(0.92, 1.0)
     parts = [
-        _box(l / 2 - cab_len, l / 2, -cab_hw, cab_hw, 0.5, cab_h, rng.uniform(0.2, 0.8)),
-        _box(-l / 2, l / 2 - cab_len - gap, -w / 2, w / 2, cargo_z0, h, rng.uniform(0.2, 0.9)),
+        _box(ln / 2 - cab_len, ln / 2, -cab_hw, cab_hw, 0.5, cab_h, rng.uniform(0.2, 0.8)),
+        _box(-ln / 2, ln / 2 - cab_len - gap, -w / 2, w / 2, cargo_z0, h, rng.uniform(0.2, 0.9)),
     ]
     r = 0.5
-    axles = (l / 2 - cab_len / 2, -l / 2 + 1.2, -l / 2 + 1.2 + 2 * r + 0.15)
+    axles = (ln / 2 - cab_len / 2, -ln / 2 + 1.2, -ln / 2 + 1.2 + 2 * r + 0.15)
     parts += _wheels(rng, axles, w, r, 0.15)
-    return (l, w, h), parts
+    return (ln, w, h), parts
 
 
 def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
@@ -75,7 +84,7 @@ def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
 
     Each section is a lower panel box plus a glass upper box over the same footprint, on wheels.
     """
-    l = rng.uniform(16.0, 18.0) if articulated else rng.uniform(10.0, 13.0)
+    ln = rng.uniform(16.0, 18.0) if articulated else rng.uniform(10.0, 13.0)
     w, h = rng.uniform(2.45, 2.6), rng.uniform(3.0, 3.6)
     clear = rng.uniform(0.3, 0.4)
     belt = rng.uniform(1.0, 1.3)
@@ -86,16 +95,18 @@ def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
         return [_box(x0, x1, -w / 2, w / 2, clear, belt, paint), _box(x0, x1, -w / 2, w / 2, belt, h, glass)]
 
     if not articulated:
-        parts = section(-l / 2, l / 2)
-        parts += _wheels(rng, (l / 2 - 2.5, -l / 2 + 3.0), w, r, 0.15)
+        parts = section(-ln / 2, ln / 2)
+        parts += _wheels(rng, (ln / 2 - 2.5, -ln / 2 + 3.0), w, r, 0.15)
     else:
         joint = 1.0
-        front = (l - joint) * rng.uniform(0.5, 0.58)
-        x_joint = l / 2 - front
-        parts = section(x_joint, l / 2) + section(-l / 2, x_joint - joint)
-        parts.append(_box(x_joint - joint, x_joint, -w / 2 + 0.1, w / 2 - 0.1, 0.5, h - 0.2, rng.uniform(0.05, 0.3)))
-        parts += _wheels(rng, (l / 2 - 2.5, x_joint + 0.8, -l / 2 + 2.5), w, r, 0.15)
-    return (l, w, h), parts
+        front = (ln - joint) * rng.uniform(0.5, 0.58)
+        x_joint = ln / 2 - front
+        parts = section(x_joint, ln / 2) + section(-ln / 2, x_joint - joint)
+        parts.append(
+            _box(x_joint - joint, x_joint, -w / 2 + 0.1, w / 2 - 0.1, 0.5, h - 0.2, rng.uniform(0.05, 0.3))
+        )
+        parts += _wheels(rng, (ln / 2 - 2.5, x_joint + 0.8, -ln / 2 + 2.5), w, r, 0.15)
+    return (ln, w, h), parts
 
 
 def pedestrian(rng: np.random.Generator) -> Model:
@@ -103,16 +114,16 @@ def pedestrian(rng: np.random.Generator) -> Model:
 
     l 0.5-0.9 (stride), w 0.5-0.8, h 1.5-1.9.
     """
-    l, w, h = rng.uniform(0.5, 0.9), rng.uniform(0.5, 0.8), rng.uniform(1.5, 1.9)
+    ln, w, h = rng.uniform(0.5, 0.9), rng.uniform(0.5, 0.8), rng.uniform(1.5, 1.9)
     cloth, skin = rng.uniform(0.1, 0.6), rng.uniform(0.2, 0.5)
     leg_r = rng.uniform(0.07, 0.1)
     hip, shoulder = 0.48 * h, 0.82 * h
-    stride = rng.uniform(0.0, l / 2 - leg_r - 0.02)
+    stride = rng.uniform(0.0, ln / 2 - leg_r - 0.02)
     head_r = rng.uniform(0.1, 0.12)
     torso_hx, torso_hy = rng.uniform(0.1, 0.14), min(w * 0.3, 0.2)
     arm_r = 0.045
     arm_y = min(torso_hy + arm_r + 0.01, w / 2 - arm_r)
-    swing = rng.uniform(0.0, l / 2 - arm_r - 0.02)
+    swing = rng.uniform(0.0, ln / 2 - arm_r - 0.02)
     parts: list[Part] = [
         ("cyl", stride, 0.09, leg_r, 0.0, hip, cloth),
         ("cyl", -stride, -0.09, leg_r, 0.0, hip, cloth),
@@ -122,7 +133,7 @@ def pedestrian(rng: np.random.Generator) -> Model:
         ("cyl", 0.0, 0.0, 0.05, shoulder, h - 2 * head_r + 0.02, skin),
         ("sph", 0.0, 0.0, h - head_r, head_r, skin),
     ]
-    return (l, w, h), parts
+    return (ln, w, h), parts
 
 
 def cyclist(rng: np.random.Generator) -> Model:
@@ -130,10 +141,10 @@ def cyclist(rng: np.random.Generator) -> Model:
 
     l 1.6-1.9, w 0.5-0.8, h 1.5-1.9.
     """
-    l, w, h = rng.uniform(1.6, 1.9), rng.uniform(0.5, 0.8), rng.uniform(1.5, 1.9)
+    ln, w, h = rng.uniform(1.6, 1.9), rng.uniform(0.5, 0.8), rng.uniform(1.5, 1.9)
     metal, cloth = rng.uniform(0.2, 0.6), rng.uniform(0.1, 0.6)
     wr = rng.uniform(0.3, 0.35)
-    ax = l / 2 - wr
+    ax = ln / 2 - wr
     bar_z = rng.uniform(0.95, 1.1)
     seat_z = rng.uniform(0.85, 0.95)
     bar_hw = min(0.3, w / 2 - 0.01)
@@ -150,17 +161,17 @@ def cyclist(rng: np.random.Generator) -> Model:
         _box(0.0, ax - 0.15, -0.2, 0.2, torso_top - 0.25, torso_top - 0.15, cloth),
         ("sph", -0.05, 0.0, h - head_r, head_r, rng.uniform(0.2, 0.5)),
     ]
-    return (l, w, h), parts
+    return (ln, w, h), parts
 
 
 def trailer(rng: np.random.Generator) -> Model:
     """Parked trailer: a cargo box on wheels with a low drawbar and no cab (unlabelled clutter)."""
-    l, w, h = rng.uniform(4.0, 12.0), rng.uniform(2.3, 2.5), rng.uniform(2.5, 3.5)
+    ln, w, h = rng.uniform(4.0, 12.0), rng.uniform(2.3, 2.5), rng.uniform(2.5, 3.5)
     bar = 1.2
     parts = [
-        _box(-l / 2, l / 2 - bar, -w / 2, w / 2, 1.0, h, rng.uniform(0.2, 0.9)),
-        _box(l / 2 - bar, l / 2, -0.08, 0.08, 0.45, 0.6, 0.3),
+        _box(-ln / 2, ln / 2 - bar, -w / 2, w / 2, 1.0, h, rng.uniform(0.2, 0.9)),
+        _box(ln / 2 - bar, ln / 2, -0.08, 0.08, 0.45, 0.6, 0.3),
     ]
-    axle = -l / 2 + min(2.0, (l - bar) / 2)
+    axle = -ln / 2 + min(2.0, (ln - bar) / 2)
     parts += _wheels(rng, (axle,), w, 0.45, 0.15)
-    return (l, w, h), parts
+    return (ln, w, h), parts

@@ -54,10 +54,18 @@ class Primitives:
         cy = np.concatenate([self.box_center[:, 1], self.cyl_center[:, 1], self.sph_center[:, 1]])
         r = np.concatenate([box_r, self.cyl_radius, self.sph_radius])
         zmin = np.concatenate(
-            [self.box_center[:, 2] - self.box_half[:, 2], self.cyl_z[:, 0], self.sph_center[:, 2] - self.sph_radius]
+            [
+                self.box_center[:, 2] - self.box_half[:, 2],
+                self.cyl_z[:, 0],
+                self.sph_center[:, 2] - self.sph_radius,
+            ]
         )
         zmax = np.concatenate(
-            [self.box_center[:, 2] + self.box_half[:, 2], self.cyl_z[:, 1], self.sph_center[:, 2] + self.sph_radius]
+            [
+                self.box_center[:, 2] + self.box_half[:, 2],
+                self.cyl_z[:, 1],
+                self.sph_center[:, 2] + self.sph_radius,
+            ]
         )
         return cx, cy, r, zmin, zmax
 
@@ -118,7 +126,9 @@ def intersect_boxes(
     """
     c, s = np.cos(yaw), np.sin(yaw)
     rel = origin[None, :] - center  # [P, 3]
-    lo = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], axis=1)  # [P, 3]
+    lo = np.stack(
+        [c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], axis=1
+    )  # [P, 3]
     ld = np.stack([c * dirs[:, 0] + s * dirs[:, 1], -s * dirs[:, 0] + c * dirs[:, 1], dirs[:, 2]], axis=1)
     inv = 1.0 / _safe(ld)  # [P, 3]
     t1 = (-half - lo) * inv

@@ -7,7 +7,8 @@ cyclists ride near the road edge. Buildings line the road behind the sidewalks; 
 bushes and fences. Poles, signs, bins and parked trailers complete the clutter. Every footprint is placed
 by rejection sampling against all earlier footprints (oriented rectangles in bird's-eye view), so nothing
 overlaps. Labels: the five CLASS_NAMES classes only; trailers and all other clutter are not labelled
-(no box at all), which makes them hard negatives.
+(no box at all), which makes them hard negatives. Label boxes are ``LABEL_MARGIN_M`` looser than the
+solids (sides and top).
 """
 
 from __future__ import annotations
@@ -22,7 +23,13 @@ from fsd.sim.ground import HeightField
 from fsd.sim.primitives import PrimitiveBuilder, Primitives
 from fsd.structures import CLASS_NAMES, wrap_angle
 
-CAR, TRUCK, BUS, PEDESTRIAN, CYCLIST = (CLASS_NAMES.index(n) for n in ("car", "truck", "bus", "pedestrian", "cyclist"))
+#: Label boxes are this much looser than the object's solids on each side and on top (like human labels),
+#: so that surface points pushed outward by range noise still fall inside the box.
+LABEL_MARGIN_M = 0.05
+
+CAR, TRUCK, BUS, PEDESTRIAN, CYCLIST = (
+    CLASS_NAMES.index(n) for n in ("car", "truck", "bus", "pedestrian", "cyclist")
+)
 
 
 def rect_corners(rects: np.ndarray) -> np.ndarray:
@@ -182,25 +189,27 @@ class _Layout:
         grown = np.array([rect[0], rect[1], rect[2] + 2 * margin, rect[3] + 2 * margin, rect[4]])
         return not rects_overlap(grown, np.array(self.rects)).any()
 
-    def base_height(self, x: float, y: float, l: float, w: float, yaw: float) -> float:
+    def base_height(self, x: float, y: float, ln: float, w: float, yaw: float) -> float:
         """Highest ground under a footprint (3 x 3 samples) plus a small clearance."""
         g = np.linspace(-0.5, 0.5, 3)
-        su, sv = np.meshgrid(g * l, g * w)
+        su, sv = np.meshgrid(g * ln, g * w)
         c, s = np.cos(yaw), np.sin(yaw)
         return float(self.ground.height(x + c * su - s * sv, y + s * su + c * sv).max()) + 0.03
 
     def place(self, model: objects.Model, x: float, y: float, yaw: float, owner: int, margin: float) -> bool:
         """Put a model at (x, y, yaw) if its footprint is free; owner >= 0 labels it with that class."""
-        (l, w, h), parts = model
-        rect = (x, y, l, w, yaw)
+        (ln, w, h), parts = model
+        rect = (x, y, ln, w, yaw)
         if not self.free(rect, margin):
             return False
         self.rects.append(rect)
-        z0 = self.base_height(x, y, l, w, yaw)
+        z0 = self.base_height(x, y, ln, w, yaw)
         obj = len(self.boxes) if owner >= 0 else -1
         self.add_parts(parts, x, y, z0, yaw, obj)
         if owner >= 0:
-            self.boxes.append((x, y, z0 + h / 2, l, w, h, float(wrap_angle(yaw))))
+            m = LABEL_MARGIN_M
+            lb, wb, hb = ln + 2 * m, w + 2 * m, h + m
+            self.boxes.append((x, y, z0 + hb / 2, lb, wb, hb, float(wrap_angle(yaw))))
             self.labels.append(owner)
         return True
 
@@ -270,7 +279,9 @@ def _place_buildings(lay: _Layout, side: float) -> None:
         refl = rng.uniform(0.1, 0.6)
         parts = [objects._box(-length / 2, length / 2, -depth / 2, depth / 2, 0.0, height, refl)]
         if rng.uniform() < 0.3 and height > 6:  # a setback upper storey
-            parts.append(objects._box(-length / 3, length / 3, -depth / 3, depth / 3, height, height + 4.0, refl))
+            parts.append(
+                objects._box(-length / 3, length / 3, -depth / 3, depth / 3, height, height + 4.0, refl)
+            )
         x, y = road.to_world(uc, v)
         lay.place(((length, depth, height + 4.0), parts), float(x), float(y), road.yaw, -1, 0.5)
 
@@ -312,7 +323,9 @@ def _pole(rng: np.random.Generator) -> objects.Model:
 
 def _fence(rng: np.random.Generator, length: float) -> objects.Model:
     t, h = rng.uniform(0.05, 0.3), rng.uniform(0.8, 2.5)
-    return (length, t, h), [objects._box(-length / 2, length / 2, -t / 2, t / 2, 0.0, h, rng.uniform(0.1, 0.6))]
+    return (length, t, h), [
+        objects._box(-length / 2, length / 2, -t / 2, t / 2, 0.0, h, rng.uniform(0.1, 0.6))
+    ]
 
 
 def _place_open_side(lay: _Layout, side: float) -> None:
@@ -354,7 +367,12 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
 
     tries = 25
     plan = [
-        (CAR, count(cfg.num_cars), lambda: objects.car(rng), dict(lane=0.55, parked=0.2, cross=0.15, lot=lot)),
+        (
+            CAR,
+            count(cfg.num_cars),
+            lambda: objects.car(rng),
+            dict(lane=0.55, parked=0.2, cross=0.15, lot=lot),
+        ),
         (TRUCK, count(cfg.num_trucks), lambda: objects.truck(rng), dict(lane=0.7, parked=0.15, cross=0.15)),
         (
             BUS,
@@ -362,7 +380,12 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
             lambda: objects.bus(rng, articulated=bool(rng.uniform() < cfg.articulated_bus_prob)),
             dict(lane=0.75, parked=0.1, cross=0.15),
         ),
-        (-1, count(cfg.num_trailers), lambda: objects.trailer(rng), dict(parked=0.7, lot=0.3 if lot else 0.0)),
+        (
+            -1,
+            count(cfg.num_trailers),
+            lambda: objects.trailer(rng),
+            dict(parked=0.7, lot=0.3 if lot else 0.0),
+        ),
     ]
     for owner, n, make, modes in plan:
         if not road.has_cross:
@@ -381,7 +404,11 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
             u = rng.uniform(-r, r)
             if mode < 0.75:  # on a sidewalk, walking along it (or idling)
                 v = road.v_c + side * rng.uniform(hw + 0.5, hw + sw - 0.5)
-                yaw = rng.choice([0.0, np.pi]) + rng.normal(0, 0.3) if rng.uniform() < 0.7 else rng.uniform(-np.pi, np.pi)
+                yaw = (
+                    rng.choice([0.0, np.pi]) + rng.normal(0, 0.3)
+                    if rng.uniform() < 0.7
+                    else rng.uniform(-np.pi, np.pi)
+                )
             elif mode < 0.9:  # crossing the road
                 v = road.v_c + rng.uniform(-hw, hw)
                 if road.has_cross and rng.uniform() < 0.5:
@@ -418,7 +445,10 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
             u += rng.uniform(15.0, 40.0)
         for _ in range(int(r * rng.uniform(0.0, 0.06))):
             size = rng.uniform(0.5, 1.2)
-            bin_ = ((size, size, size * 1.2), [objects._box(-size / 2, size / 2, -size / 2, size / 2, 0, size * 1.2, 0.3)])
+            bin_ = (
+                (size, size, size * 1.2),
+                [objects._box(-size / 2, size / 2, -size / 2, size / 2, 0, size * 1.2, 0.3)],
+            )
             lay.place_road(bin_, rng.uniform(-r, r), road.v_c + side * (hw + sw - 0.5), 0.0, -1, 0.1)
     for side in open_sides:
         _place_open_side(lay, side)

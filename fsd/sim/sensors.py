@@ -72,7 +72,11 @@ class SensorSetup:
         az = self.azimuths()[:, None]  # [A, 1]
         el = self.elevations[None, :]  # [1, E]
         d = np.stack(
-            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), (len(az), el.shape[1]))],
+            [
+                np.cos(el) * np.cos(az),
+                np.cos(el) * np.sin(az),
+                np.broadcast_to(np.sin(el), (len(az), el.shape[1])),
+            ],
             axis=-1,
         )  # [A, E, 3]
         return d.reshape(-1, 3)

@@ -36,15 +36,18 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     out = np.zeros((len(pts), len(boxes)), dtype=bool)
     order = np.argsort(pts[:, 0], kind="stable")
     xs = pts[order, 0]
-    for j, (x, y, z, l, w, h, yaw) in enumerate(boxes):
+    for j, (x, y, z, ln, w, h, yaw) in enumerate(boxes):
         # Points within the box's bounding radius in x (sorted search), then the exact box-frame test.
-        rad = 0.5 * float(np.hypot(l, w))
-        lo, hi = int(np.searchsorted(xs, x - rad, side="left")), int(np.searchsorted(xs, x + rad, side="right"))
+        rad = 0.5 * float(np.hypot(ln, w))
+        lo, hi = (
+            int(np.searchsorted(xs, x - rad, side="left")),
+            int(np.searchsorted(xs, x + rad, side="right")),
+        )
         idx = order[lo:hi]
         idx = idx[(np.abs(pts[idx, 1] - y) <= rad) & (np.abs(pts[idx, 2] - z) <= h / 2)]
         dx, dy = pts[idx, 0] - x, pts[idx, 1] - y
         c, s = np.cos(yaw), np.sin(yaw)
-        out[idx, j] = (np.abs(c * dx + s * dy) <= l / 2) & (np.abs(-s * dx + c * dy) <= w / 2)
+        out[idx, j] = (np.abs(c * dx + s * dy) <= ln / 2) & (np.abs(-s * dx + c * dy) <= w / 2)
     return out
 
 

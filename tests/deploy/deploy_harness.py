@@ -58,13 +58,21 @@ def dev_users() -> dict[str, str]:
     return dict(ln.split(":", 1) for ln in lines)
 
 
-def router_overrides(port: int, protocol: str = "tcp", users_file: Path = DEV_USERS) -> dict[str, Any]:
-    """The only keys of router.json5 replaced on loopback."""
-    return {
-        "listen/endpoints": [f"{protocol}/127.0.0.1:{port}"],
-        "transport/auth/usrpwd/dictionary_file": str(users_file),
-        "scouting": NO_SCOUTING,
-    }
+def router_config(
+    path: Path, port: int, protocol: str = "tcp", extra: dict[str, Any] | None = None
+) -> zenoh.Config:
+    """A committed router config with only the loopback-specific keys replaced.
+
+    The listen endpoint becomes ``<protocol>/127.0.0.1:<port>``, scouting is off, and the usrpwd dictionary
+    path (a container path) is pointed at the development dictionary *only if the file sets one*, so a
+    router file without authentication stays without it and the tests notice.
+    """
+    cfg = read_config(path, {"listen/endpoints": [f"{protocol}/127.0.0.1:{port}"], "scouting": NO_SCOUTING})
+    if config_json(cfg, "transport/auth/usrpwd/dictionary_file") is not None:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(DEV_USERS)))
+    for key, value in (extra or {}).items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
 
 
 def client_overrides(port: int, protocol: str = "tcp", timeout_ms: int = 3000) -> dict[str, Any]:

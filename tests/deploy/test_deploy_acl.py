@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from deploy_harness import (
     free_port,
     opened,
     read_config,
-    router_overrides,
+    router_config,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -36,7 +37,7 @@ BLOCK = zenoh.CongestionControl.BLOCK
 def router_port() -> Iterator[int]:
     """A router from deploy/zenoh/router.json5 on a free loopback port, for this module."""
     port = free_port()
-    with opened(read_config(ROUTER_CONFIG, router_overrides(port))):
+    with opened(router_config(ROUTER_CONFIG, port)):
         yield port
 
 
@@ -58,8 +59,6 @@ def monitor(router_port: int) -> Iterator[Recorder]:
 
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
     """Whether a declared publisher sees a matching subscriber within timeout_s (declarations propagate)."""
-    import time
-
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if publisher.matching_status.matching:
@@ -154,6 +153,8 @@ def test_monitor_can_read_but_not_write(router_port: int) -> None:
         with opened(client("worker", router_port)) as wk2:
             wk2.put("fsd/sentinel", b"ok", congestion_control=BLOCK)
             assert seen.wait_key("fsd/sentinel")
+        # The monitor may write nowhere, so no sentinel can follow its puts on its own link: allow a grace.
+        time.sleep(0.3)
         assert b"monitor-forgery" not in [p for _, p in seen.samples]
 
 
@@ -161,8 +162,6 @@ def test_health_query_and_liveliness_through_the_acl(router_port: int) -> None:
     with opened(client("worker", router_port)) as wk, opened(client("monitor", router_port)) as mon:
         token = wk.liveliness().declare_token("fsd/workers/w1")
         queryable = wk.declare_queryable("fsd/health/w1", lambda q: q.reply("fsd/health/w1", b"ready"))
-        import time
-
         replies: list[bytes] = []
         deadline = time.monotonic() + 5.0
         while not replies and time.monotonic() < deadline:
@@ -187,16 +186,19 @@ def test_payload_over_the_size_limit_is_dropped(router_port: int, monitor: Recor
     assert "lidar/huge/points" not in sizes
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="the openssl CLI is needed to make test certificates")
+@pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="the openssl CLI is needed to make test certificates"
+)
 def test_tls_mtls_example_config_works(tmp_path: Path) -> None:
     pki = tmp_path / "pki"
     script = Path(__file__).resolve().parents[2] / "deploy" / "tls" / "gen-certs.sh"
     subprocess.run(["sh", str(script), str(pki)], check=True, capture_output=True, timeout=60)
     port = free_port()
-    router_cfg = read_config(
+    router_cfg = router_config(
         ROUTER_TLS_CONFIG,
-        {
-            **router_overrides(port, protocol="tls"),
+        port,
+        protocol="tls",
+        extra={
             "transport/link/tls/listen_certificate": str(pki / "router.pem"),
             "transport/link/tls/listen_private_key": str(pki / "router.key"),
             "transport/link/tls/root_ca_certificate": str(pki / "ca.pem"),
@@ -222,8 +224,8 @@ def test_tls_mtls_example_config_works(tmp_path: Path) -> None:
             pub.put("lidar/front/points", b"over-mtls", congestion_control=BLOCK)
             pub.put("fsd/detections", b"denied-over-mtls", congestion_control=BLOCK)
             assert rec.wait_key("lidar/front/points")
-        links = [str(link) for link in mon.info.links()]
-        assert links and all(link.startswith("tls/") for link in links), links
+        links = [str(link.dst) for link in mon.info.links()]
+        assert links and all(dst.startswith("tls/") for dst in links), links
         # mTLS: a client that presents no certificate cannot open a link.
         no_cert = tls_client("publisher", timeout_ms=1500)
         no_cert.insert_json5("transport/link/tls/enable_mtls", "false")

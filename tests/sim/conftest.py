@@ -50,13 +50,13 @@ def primitive_sdf(points: np.ndarray, prims: Primitives) -> np.ndarray:
 
 def inside_box_loop(points: np.ndarray, box: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """Points [N, 3] inside one box (x, y, z, l, w, h, yaw), inclusive, by rotating each point in a loop."""
-    x, y, z, l, w, h, yaw = (float(v) for v in box)
+    x, y, z, ln, w, h, yaw = (float(v) for v in box)
     out = np.zeros(len(points), dtype=bool)
     for i, (px, py, pz) in enumerate(np.asarray(points, dtype=np.float64)[:, :3]):
         dx, dy = px - x, py - y
         lx = dx * np.cos(-yaw) - dy * np.sin(-yaw)
         ly = dx * np.sin(-yaw) + dy * np.cos(-yaw)
-        out[i] = abs(lx) <= l / 2 + tol and abs(ly) <= w / 2 + tol and abs(pz - z) <= h / 2 + tol
+        out[i] = abs(lx) <= ln / 2 + tol and abs(ly) <= w / 2 + tol and abs(pz - z) <= h / 2 + tol
     return out
 
 

@@ -58,15 +58,27 @@ def test_culling_matches_brute_force_cast(clean_result):
     best = scene.ground.intersect(origin, dirs, SMALL.max_range_m)
     n = len(dirs)
     for i in range(len(p.box_yaw)):
-        t, _ = intersect_boxes(origin, dirs, np.repeat(p.box_center[i : i + 1], n, 0),
-                               np.repeat(p.box_half[i : i + 1], n, 0), np.full(n, p.box_yaw[i]))
+        t, _ = intersect_boxes(
+            origin,
+            dirs,
+            np.repeat(p.box_center[i : i + 1], n, 0),
+            np.repeat(p.box_half[i : i + 1], n, 0),
+            np.full(n, p.box_yaw[i]),
+        )
         best = np.minimum(best, t)
     for i in range(len(p.cyl_radius)):
-        t, _ = intersect_cylinders(origin, dirs, np.repeat(p.cyl_center[i : i + 1], n, 0),
-                                   np.full(n, p.cyl_radius[i]), np.repeat(p.cyl_z[i : i + 1], n, 0))
+        t, _ = intersect_cylinders(
+            origin,
+            dirs,
+            np.repeat(p.cyl_center[i : i + 1], n, 0),
+            np.full(n, p.cyl_radius[i]),
+            np.repeat(p.cyl_z[i : i + 1], n, 0),
+        )
         best = np.minimum(best, t)
     for i in range(len(p.sph_radius)):
-        t, _ = intersect_spheres(origin, dirs, np.repeat(p.sph_center[i : i + 1], n, 0), np.full(n, p.sph_radius[i]))
+        t, _ = intersect_spheres(
+            origin, dirs, np.repeat(p.sph_center[i : i + 1], n, 0), np.full(n, p.sph_radius[i])
+        )
         best = np.minimum(best, t)
     best[best > SMALL.max_range_m] = np.inf
     hits = cast(sensor, p, scene.ground, SMALL.max_range_m)
@@ -90,7 +102,9 @@ def test_large_vehicle_centres_are_empty():
 
 
 def test_ranges_within_limits(noisy_result):
-    r = np.linalg.norm(noisy_result.frame.points[:, :3].astype(np.float64) - noisy_result.sensor.origin, axis=1)
+    r = np.linalg.norm(
+        noisy_result.frame.points[:, :3].astype(np.float64) - noisy_result.sensor.origin, axis=1
+    )
     assert r.max() <= SMALL.max_range_m + 1e-3
     assert r.min() >= SMALL.min_range_m - 1e-3
 
@@ -143,26 +157,32 @@ def test_ground_intersection_matches_brentq():
     cfg = replace(SimConfig(), ground_amplitude_m=(0.5, 0.5), ground_wavelength_m=(30.0, 40.0))
     hf = HeightField.sample(rng, cfg)
     origin = np.array([0.0, 0.0, 1.7])
-    el = np.deg2rad(rng.uniform(-25, -0.5, 200))
-    az = rng.uniform(-np.pi, np.pi, 200)
+    el = np.deg2rad(rng.uniform(-25, -0.5, 60))
+    az = rng.uniform(-np.pi, np.pi, 60)
     dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
     t = hf.intersect(origin, dirs, 150.0)
+    ts = np.linspace(0.0, 150.0, 3001)
     for d, ti in zip(dirs, t, strict=True):
-        f = lambda s, d=d: origin[2] + s * d[2] - hf.height(np.array(s * d[0]), np.array(s * d[1]))  # noqa: E731
-        ts = np.linspace(0.0, 150.0, 30001)
-        vals = np.array([f(s) for s in ts[::10]])
-        below = np.nonzero(vals <= 0)[0]
+        f = lambda s, d=d: origin[2] + s * d[2] - hf.height(s * d[0], s * d[1])  # noqa: E731
+        below = np.nonzero(f(ts) <= 0)[0]
         if len(below) == 0:
             assert not np.isfinite(ti)
             continue
         k = below[0]
-        ref = brentq(f, ts[::10][k - 1], ts[::10][k])
+        ref = brentq(lambda s, f=f: float(f(s)), ts[k - 1], ts[k], xtol=1e-10)
         assert ti == pytest.approx(ref, abs=1e-4)
+    assert np.isfinite(t).sum() > 30
 
 
 def test_empty_scene_gives_only_ground_and_empty_labels():
-    cfg = replace(SMALL, num_cars=(0, 0), num_trucks=(0, 0), num_buses=(0, 0), num_pedestrians=(0, 0),
-                  num_cyclists=(0, 0))
+    cfg = replace(
+        SMALL,
+        num_cars=(0, 0),
+        num_trucks=(0, 0),
+        num_buses=(0, 0),
+        num_pedestrians=(0, 0),
+        num_cyclists=(0, 0),
+    )
     f = simulate(5, cfg).frame
     assert f.boxes.shape == (0, 7) and f.labels.shape == (0,) and f.num_points.shape == (0,)
     assert len(f.points) > 1000

@@ -1,0 +1,475 @@
+"""Range-scaling benchmark (FSD paper Fig. 5 and Table 4): FSD vs the dense BEV counterpart vs perception range.
+
+Both models run in ONE process on the SAME clouds, cropped to |x|, |y| <= R for each range R. The dense
+model's grid is set to +-R (it covers the whole perception range, so its cost follows the area); FSD keeps
+its preset's range (its cost follows the points, not the range). For each (input, sparsity, range, model):
+median and p90 latency over `runs` timed forwards after `warmup` untimed ones (the two models alternate, so
+background load hits both alike), the peak memory of one timed forward, and the points / non-empty voxels
+the model saw.
+
+Peak memory is measured the same way for both models. CPU: peak RSS above the RSS just before the forward:
+the kernel's high-water mark is reset through /proc/self/clear_refs and read from VmHWM, and glibc's mmap
+threshold is pinned at 64 KiB (mallopt) so freed tensors go back to the OS at once instead of being kept in
+the heap (tracemalloc does not see torch's allocations). CUDA: torch.cuda.max_memory_allocated minus the
+allocation before the forward.
+
+Inputs: the real Argoverse 2 sweep in ../shared/data/real/av2 when present (or --input FILE) and simulated
+200 m scenes (SimConfig.benchmark()). Sparsity (paper Table 4): `none`; `noground`: points with z < 0.2 m in
+the canonical frame removed; `corridor` (simulated scenes only): only points with |y| < 10 m (a road ROI).
+
+FSD with random weights (no shipped `cpu` weights) would find no foreground and skip grouping, SIR and group
+correction; for a fair cost its thresholds are then opened (every point is a foreground candidate) so every
+stage runs at the preset's caps: max_fg_per_class points per class, max_groups groups, max_proposals
+proposals. The dense model is random-initialised with its score threshold opened the same way (top_k peaks
+reach NMS). The JSON says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import gc
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fsd.config import FSDConfig
+from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
+from fsd.model.types import PointBatch
+
+REPO = Path(__file__).resolve().parents[1]
+AV2_LOG = (
+    REPO
+    / ".."
+    / "shared"
+    / "data"
+    / "real"
+    / "av2"
+    / "sensor"
+    / "val"
+    / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+)
+SPARSITIES = ("none", "noground", "corridor")
+GROUND_Z = 0.2  # m, canonical frame: points below are "ground" for the noground variant
+CORRIDOR_Y = 10.0  # m, |y| half-width of the road corridor
+
+
+@dataclass(frozen=True)
+class BenchInput:
+    """One benchmark cloud in the canonical frame: points [N, 4] float32; kind "real" or "sim"."""
+
+    name: str
+    kind: str
+    points: np.ndarray
+
+
+# ------------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fsd bench range", description=__doc__.splitlines()[0])
+    p.add_argument("--ranges", default="50,75,100,150,200", help="perception ranges R (|x|,|y| <= R), metres")
+    p.add_argument(
+        "--input", default=None, help="point file (default: the AV2 sweep in ../shared when present)"
+    )
+    p.add_argument("--format", default=None, help="reader format of --input (default: inferred)")
+    p.add_argument(
+        "--sim-seeds", default="0", help="seeds of simulated 200 m scenes, comma-separated ('' = none)"
+    )
+    p.add_argument("--runs", type=int, default=3, help="timed forwards per (model, range)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed forwards before timing")
+    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads on CPU (1: robust on a shared machine, where 2 OpenMP threads on 2 busy "
+        "cores slow FSD's many small ops by up to 6x; 2 on an idle machine)",
+    )
+    p.add_argument(
+        "--sparsity",
+        default="none",
+        help=f"comma-separated subset of {','.join(SPARSITIES)} (Table 4: all three)",
+    )
+    p.add_argument("--fsd", default="cpu", help="FSD preset (its shipped weights when present) or checkpoint")
+    p.add_argument(
+        "--fsd-fg-cap",
+        type=int,
+        default=None,
+        help="foreground points per class when FSD has random weights (default: the preset's cap / classes)",
+    )
+    p.add_argument("--dense-preset", default="cpu", choices=sorted(DENSE_PRESETS))
+    p.add_argument("--json", required=True, help="output JSON path")
+    p.add_argument("--png", default=None, help="output plot path (latency and memory vs range)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    ranges = [float(r) for r in args.ranges.split(",") if r.strip()]
+    sparsities = [s.strip() for s in args.sparsity.split(",") if s.strip()]
+    bad = [s for s in sparsities if s not in SPARSITIES]
+    if bad or not ranges:
+        print(
+            f"--sparsity must be a subset of {SPARSITIES} (got {bad}); --ranges must not be empty",
+            file=sys.stderr,
+        )
+        return 2
+    seeds = [int(s) for s in (args.sim_seeds or "").split(",") if s.strip()]
+    try:
+        inputs = load_inputs(args.input, args.format, seeds, real=not args.no_real)
+        if args.sim_seeds is None and not inputs:
+            inputs = load_inputs(None, None, [0], real=False)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"fsd bench range: {exc}", file=sys.stderr)
+        return 2
+    if not inputs:
+        print(
+            "fsd bench range: no input (no --input, no AV2 sweep found, --sim-seeds empty)", file=sys.stderr
+        )
+        return 2
+    report = run_benchmark(inputs, ranges, sparsities, args)
+    report["command"] = " ".join(["fsd bench range", *(sys.argv[1:] if argv is None else argv)])
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+    print(format_table(report))
+    if args.png:
+        plot(report, args.png)
+    print(f"wrote {args.json}" + (f" and {args.png}" if args.png else "") + f" in {report['wall_s']:.0f} s")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------------
+def load_inputs(
+    path: str | None, fmt: str | None, sim_seeds: list[int], real: bool = True
+) -> list[BenchInput]:
+    """The real cloud (--input, else the AV2 fixture sweep when present) and simulated benchmark scenes."""
+    out = []
+    if not real:
+        pass
+    elif path is not None:
+        from fsd.data.readers import read_frame
+
+        frame = read_frame(path, fmt)
+        out.append(BenchInput(str(path), "real", np.asarray(frame.points, np.float32)[:, :4]))
+    elif AV2_LOG.resolve().is_dir():
+        from fsd.data.av2 import read_av2_sweep
+
+        frame = read_av2_sweep(AV2_LOG.resolve())
+        out.append(BenchInput(frame.name, "real", np.asarray(frame.points, np.float32)[:, :4]))
+    if sim_seeds:
+        from fsd.sim import SimConfig, simulate_frame
+
+        for seed in sim_seeds:
+            frame = simulate_frame(seed, SimConfig.benchmark())
+            out.append(
+                BenchInput(f"sim:benchmark/seed{seed}", "sim", np.asarray(frame.points, np.float32)[:, :4])
+            )
+    return out
+
+
+def apply_sparsity(points: np.ndarray, sparsity: str) -> np.ndarray:
+    """The cloud with ground removed (noground) or cut to the road corridor (corridor)."""
+    if sparsity == "noground":
+        return points[points[:, 2] >= GROUND_Z]
+    if sparsity == "corridor":
+        return points[np.abs(points[:, 1]) < CORRIDOR_Y]
+    return points
+
+
+def crop(points: np.ndarray, range_m: float) -> np.ndarray:
+    """Points with |x| <= R and |y| <= R."""
+    return points[(np.abs(points[:, 0]) <= range_m) & (np.abs(points[:, 1]) <= range_m)]
+
+
+# ------------------------------------------------------------------------------------------------------
+def _pin_malloc() -> bool:
+    """Fix glibc's mmap threshold at 64 KiB so freed tensors return to the OS (RSS tracks live memory)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-3, 64 * 1024))  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
+def _status_kb(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+class PeakMemory:
+    """Peak memory of one call, MB above the level just before it (CPU: RSS high-water; CUDA: allocated)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.method = (
+            "cuda max_memory_allocated" if self.cuda else "peak RSS delta (VmHWM reset via clear_refs)"
+        )
+        if not self.cuda:
+            try:
+                Path("/proc/self/clear_refs").write_text("5")
+            except OSError:
+                self.method = "peak RSS delta (ru_maxrss, not resettable: upper range only)"
+
+    def measure(self, fn) -> float:
+        gc.collect()
+        if self.cuda:
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            base = torch.cuda.memory_allocated()
+            fn()
+            torch.cuda.synchronize()
+            return (torch.cuda.max_memory_allocated() - base) / 2**20
+        if "clear_refs" in self.method:
+            Path("/proc/self/clear_refs").write_text("5")
+            base = _status_kb("VmRSS")
+            fn()
+            return (_status_kb("VmHWM") - base) / 1024
+        import resource
+
+        base = _status_kb("VmRSS")
+        fn()
+        return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+
+
+def _open_thresholds(cfg: FSDConfig, fg_cap: int | None = None) -> FSDConfig:
+    """Every point a foreground candidate and every proposal kept, so each stage runs at its caps.
+
+    Random scores pick the same points for every class, so the per-class cap is split over the classes
+    (default: max_fg_per_class / K, i.e. one class's cap in total, about what a trained model keeps on a
+    car-dominated 200 m sweep: the AV2 fixture has 8.3k car points, capped at 4000). fg_cap overrides it.
+    """
+    k = cfg.num_classes
+    cap = fg_cap if fg_cap is not None else cfg.grouping.max_fg_per_class // k
+    return replace(
+        cfg,
+        grouping=replace(cfg.grouping, score_thresh=(0.0,) * k, max_fg_per_class=cap),
+        test=replace(cfg.test, score_thresh=0.0),
+    )
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: list[str], args) -> dict:
+    """Latency / memory rows for both models over inputs x sparsity x ranges."""
+    t_start = time.time()
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(args.threads)
+    pinned = _pin_malloc() if device.type == "cpu" else False
+    mem = PeakMemory(device)
+
+    import warnings
+
+    from fsd.detector import load_model
+
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        fsd_model, fsd_preset, fsd_source = load_model(args.fsd, str(device))
+    fsd_model.eval()
+    forced = fsd_source == "random-init"
+    if forced:
+        fsd_model.cfg = _open_thresholds(fsd_model.cfg, args.fsd_fg_cap)
+    dense_cfg = DENSE_PRESETS[args.dense_preset]
+    base_cfg = fsd_model.cfg
+    torch.manual_seed(0)
+    dense_base = DenseDetector(with_range(base_cfg, max(ranges)), dense_cfg).to(device).eval()
+    dense_state = dense_base.state_dict()
+
+    rows = []
+    for inp in inputs:
+        for sparsity in sparsities:
+            if sparsity == "corridor" and inp.kind != "sim":
+                continue
+            cloud = apply_sparsity(inp.points, sparsity)
+            for r in sorted(ranges):
+                pts = crop(cloud, r)
+                batch = PointBatch(
+                    torch.from_numpy(np.ascontiguousarray(pts)).to(device),
+                    torch.zeros(len(pts), dtype=torch.long, device=device),
+                    1,
+                    profile=True,  # per-stage wall times; on CPU this adds no synchronisation
+                )
+                dense = DenseDetector(with_range(base_cfg, r), dense_cfg).to(device).eval()
+                dense.load_state_dict(dense_state)
+                models = {"fsd": fsd_model, "dense": dense}
+                rows.extend(_time_pair(models, batch, args.warmup, args.runs, mem, device, inp, sparsity, r))
+                del dense, models
+                print(
+                    f"  {inp.name} {sparsity:8s} R={r:5.0f} m  "
+                    + "  ".join(
+                        f"{x['model']} {x['median_ms']:8.1f} ms {x['peak_mem_mb']:7.1f} MB" for x in rows[-2:]
+                    ),
+                    file=sys.stderr,
+                    flush=True,
+                )
+    return {
+        "device": _device_name(device, args.threads),
+        "input": ", ".join(f"{i.name} ({len(i.points)} points)" for i in inputs),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "runs": args.runs,
+        "warmup": args.warmup,
+        "memory_method": mem.method + ("; glibc mmap threshold pinned at 64 KiB" if pinned else ""),
+        "fsd": {
+            "preset": fsd_preset,
+            "weights": fsd_source,
+            "forced_foreground": forced,
+            "max_fg_per_class": fsd_model.cfg.grouping.max_fg_per_class,
+            "score_thresh": list(fsd_model.cfg.grouping.score_thresh),
+            "max_groups": fsd_model.cfg.grouping.max_groups,
+            "max_proposals": fsd_model.cfg.correction.max_proposals,
+            "voxel_size": list(fsd_model.cfg.voxel.voxel_size),
+            "pc_range": list(fsd_model.cfg.voxel.pc_range),
+        },
+        "dense": {
+            "preset": args.dense_preset,
+            "weights": "random-init",
+            "score_thresh": base_cfg.test.score_thresh,
+            "bev_cell": list(dense_base.bev_cell),
+            "config": asdict(dense_cfg),
+            "params": sum(p.numel() for p in dense_base.parameters()),
+        },
+        "results": rows,
+        "wall_s": time.time() - t_start,
+    }
+
+
+def _time_pair(
+    models: dict, batch: PointBatch, warmup: int, runs: int, mem: PeakMemory, device, inp, sparsity, r
+):
+    """Warm up both models, then alternate timed runs; the first timed run of each also records peak memory."""
+    times = {name: [] for name in models}
+    peak = {}
+    stats = {}
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    with torch.inference_mode():
+        for model in models.values():
+            for _ in range(warmup):
+                model(batch)
+        for i in range(runs):
+            for name, model in models.items():
+                out = {}
+
+                def fwd(model=model, out=out):
+                    sync()
+                    t0 = time.perf_counter()
+                    out["o"] = model(batch)
+                    sync()
+                    out["ms"] = (time.perf_counter() - t0) * 1000
+
+                if i == 0:
+                    peak[name] = mem.measure(fwd)
+                else:
+                    fwd()
+                times[name].append(out["ms"])
+                stats[name] = out["o"].stats
+                del out
+    rows = []
+    for name in models:
+        s = stats[name]
+        row = {
+            "model": name,
+            "input": inp.name,
+            "sparsity": sparsity,
+            "range_m": r,
+            "median_ms": statistics.median(times[name]),
+            "p90_ms": _percentile(times[name], 90),
+            "peak_mem_mb": peak[name],
+            "points": int(s["points"]),
+            "voxels": int(s["voxels"]),
+            "times_ms": times[name],
+            "stages_ms": {k.removeprefix("ms_"): round(v, 1) for k, v in s.items() if k.startswith("ms_")},
+        }
+        if name == "dense":
+            row["bev_cells"] = int(s["bev_cells"])
+        else:
+            row.update(fg_points=int(s.get("fg_points", 0)), groups=int(s.get("groups", 0)))
+            row["proposals"] = int(s.get("proposals", 0))
+        rows.append(row)
+    return rows
+
+
+def _device_name(device: torch.device, threads: int) -> str:
+    if device.type == "cuda":
+        return f"cuda: {torch.cuda.get_device_name(device)}"
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"cpu: {cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads"
+
+
+# ------------------------------------------------------------------------------------------------------
+def format_table(report: dict) -> str:
+    """Markdown table: one line per (input, sparsity, range) with both models side by side and the ratios."""
+    by_key: dict[tuple, dict] = {}
+    for row in report["results"]:
+        by_key.setdefault((row["input"], row["sparsity"], row["range_m"]), {})[row["model"]] = row
+    lines = [
+        "| input | sparsity | range ±R (m) | points | voxels | FSD median / p90 ms | dense median / p90 ms "
+        "| dense/FSD latency | FSD peak MB | dense peak MB | dense/FSD memory |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (inp, sp, r), pair in by_key.items():
+        f, d = pair["fsd"], pair["dense"]
+        lines.append(
+            f"| {inp} | {sp} | {r:.0f} | {f['points']:,} | {f['voxels']:,} "
+            f"| {f['median_ms']:.0f} / {f['p90_ms']:.0f} | {d['median_ms']:.0f} / {d['p90_ms']:.0f} "
+            f"| {d['median_ms'] / f['median_ms']:.1f}x | {f['peak_mem_mb']:.0f} | {d['peak_mem_mb']:.0f} "
+            f"| {d['peak_mem_mb'] / max(f['peak_mem_mb'], 1e-3):.1f}x |"
+        )
+    return "\n".join(lines)
+
+
+def plot(report: dict, path: str | Path) -> None:
+    """Latency and peak memory vs range for both models (paper Fig. 5); one line per input and sparsity."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
+    series: dict[tuple, list] = {}
+    for row in report["results"]:
+        series.setdefault((row["model"], row["input"], row["sparsity"]), []).append(row)
+    inputs = sorted({k[1] for k in series})
+    markers = dict(zip(inputs, "osD^v", strict=False))
+    styles = {"none": "-", "noground": "--", "corridor": ":"}
+    colors = {"fsd": "tab:blue", "dense": "tab:red"}
+    for (model, inp, sp), rows in series.items():
+        rows = sorted(rows, key=lambda x: x["range_m"])
+        rr = [x["range_m"] for x in rows]
+        label = f"{'FSD' if model == 'fsd' else 'dense'} · {inp.split('/')[0]} · {sp}"
+        kw = dict(color=colors[model], ls=styles[sp], marker=markers[inp], alpha=1.0 if sp == "none" else 0.6)
+        axes[0].plot(rr, [x["median_ms"] for x in rows], label=label, **kw)
+        axes[1].plot(rr, [x["peak_mem_mb"] for x in rows], label=label, **kw)
+    axes[0].set_ylabel("median latency (ms)")
+    axes[1].set_ylabel("peak memory of one forward (MB)")
+    for ax in axes:
+        ax.set_xlabel("perception range ±R (m)")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"FSD vs dense BEV detector vs range — {report['device']}", fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

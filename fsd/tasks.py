@@ -1,0 +1,93 @@
+"""Library functions behind the `fsd` CLI: train, eval, detect."""
+
+from __future__ import annotations
+
+import json
+import time
+
+
+def run_train(args):
+    """`fsd train`: train a preset on simulated data; returns the final checkpoint path."""
+    from fsd.config import PRESETS
+    from fsd.data.sources import SimTrainSource
+    from fsd.train import TrainConfig, train
+
+    if args.data != "sim":
+        raise SystemExit(f"--data {args.data!r}: only 'sim' training data is supported")
+    cfg = PRESETS[args.preset]
+    if args.variant:
+        cfg = cfg.with_variant(args.variant)
+    tcfg = TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        num_frames=args.num_frames,
+        ckpt_every=args.ckpt_every,
+        augment=not args.no_augment,
+        extra={"preset": args.preset, "variant": cfg.variant},
+    )
+    source = SimTrainSource(args.num_frames, augment=tcfg.augment)
+    return train(
+        cfg, source, args.out, tcfg, device=args.device, resume=not args.no_resume, preset_name=args.preset
+    )
+
+
+def predict_frames(detector, frames, batch_size: int = 4):
+    """Detections for frames (canonical frame), in batches."""
+    out = []
+    for i in range(0, len(frames), batch_size):
+        out += detector.predict([f.points for f in frames[i : i + batch_size]])
+    return out
+
+
+def run_eval(checkpoint: str, data: str, frames: int | None, device: str = "cpu", batch_size: int = 4):
+    """`fsd eval`: metrics dict and a Markdown table."""
+    from fsd.data.sources import eval_frames
+    from fsd.detector import load_detector
+    from fsd.evaluate import evaluate, format_table
+
+    detector = load_detector(checkpoint, device)
+    test_frames = eval_frames(data, frames)
+    t0 = time.time()
+    preds = predict_frames(detector, test_frames, batch_size)
+    result = evaluate(preds, test_frames, detector.class_names)
+    result["checkpoint"] = checkpoint
+    result["data"] = data
+    result["seconds"] = round(time.time() - t0, 1)
+    return result, format_table(result)
+
+
+def run_detect(args) -> str:
+    """`fsd detect`: boxes of one file, in the file's own frame, as a table or JSON."""
+    from fsd.data.readers import read_frame
+    from fsd.detector import load_detector
+
+    frame = read_frame(args.input, args.format)
+    detector = load_detector(args.checkpoint, args.device)
+    det = detector.predict([frame.points])[0]
+    keep = det.scores >= args.score_thresh
+    det = type(det)(det.boxes[keep], det.scores[keep], det.labels[keep], det.class_names)
+    if args.png:
+        from fsd.viz import render_bev
+
+        gt = frame.boxes if len(frame.boxes) else None
+        render_bev(args.png, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt)
+    in_file = det.transformed(frame.sensor_from_canonical)
+    rows = [
+        {
+            "label": name,
+            "score": round(float(s), 4),
+            **{k: round(float(v), 4) for k, v in zip(("x", "y", "z", "l", "w", "h", "yaw"), b, strict=True)},
+        }
+        for name, s, b in zip(in_file.names, in_file.scores, in_file.boxes, strict=True)
+    ]
+    if args.json:
+        return json.dumps({"input": str(args.input), "model": detector.source, "detections": rows}, indent=2)
+    lines = [f"{len(rows)} detections from {args.input} ({detector.source})"]
+    lines += [
+        f"{r['label']:<11} {r['score']:.3f}  x={r['x']:8.2f} y={r['y']:8.2f} z={r['z']:6.2f}  "
+        f"l={r['l']:5.2f} w={r['w']:5.2f} h={r['h']:5.2f} yaw={r['yaw']:6.2f}"
+        for r in rows
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,200 @@
+"""``fsd-service demo``: a worker process, a simulated publisher and an echo, then a summary.
+
+Everything runs on embedded defaults on loopback: the worker is a child process (``python -m service.cli
+run``) listening on a free 127.0.0.1 port with multicast scouting off; this process publishes simulated
+sweeps to it, listens to its outputs, stops it with SIGTERM once every sweep is accounted for, and prints
+frames in/out, drops, detections per class and latency percentiles.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.settings import StartupError, load_client_settings
+from service.tools import OutputListener, format_detections, publish_clouds, query_health, sim_frames
+from service.transport import open_session
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class DemoSummary:
+    """What the demo saw: sweeps in and out, drops, detections per class, latency (ms)."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    dropped: int = 0
+    rejected: int = 0
+    per_class: Counter = field(default_factory=Counter)
+    age_ms: list[float] = field(default_factory=list)
+    infer_ms: list[float] = field(default_factory=list)
+    service_ms: list[float] = field(default_factory=list)
+    worker_exit: int | None = None
+    model: str = ""
+
+    def lines(self) -> list[str]:
+        def pct(values: list[float], q: float) -> str:
+            return f"{np.percentile(values, q):.1f}" if values else "-"
+
+        classes = ", ".join(f"{k} {v}" for k, v in sorted(self.per_class.items())) or "none"
+        return [
+            "== fsd-service demo summary ==",
+            f"model            {self.model}",
+            f"frames in        {self.frames_in}",
+            f"frames out       {self.frames_out}",
+            f"dropped          {self.dropped} (latest-wins), rejected {self.rejected}",
+            f"detections       {sum(self.per_class.values())} ({classes})",
+            f"age ms           p50 {pct(self.age_ms, 50)}  p99 {pct(self.age_ms, 99)}  (stamp -> published)",
+            f"inference ms     p50 {pct(self.infer_ms, 50)}  p99 {pct(self.infer_ms, 99)}",
+            f"service ms       p50 {pct(self.service_ms, 50)}  p99 {pct(self.service_ms, 99)}  (received -> published)",
+            f"worker exit code {self.worker_exit}",
+        ]
+
+
+def run_demo(
+    frames: int = 30,
+    num_sensors: int = 1,
+    rate_hz: float = 10.0,
+    checkpoint: str = "cpu",
+    device: str = "cpu",
+    max_points: int | None = None,
+    port: int | None = None,
+    quiet: bool = False,
+    ready_timeout_s: float = 300.0,
+    extra_worker_args: tuple[str, ...] = (),
+) -> int:
+    """Run the demo; prints the summary and returns 0 when detections came back and the worker exited 0."""
+    port = port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    worker_id = f"demo-{os.getpid()}"
+    cmd = [sys.executable, "-m", "service.cli", "run", "--listen", endpoint, "--worker-id", worker_id]
+    cmd += ["--checkpoint", checkpoint, "--device", device, *extra_worker_args]
+    sensors = [f"sim{i}" for i in range(num_sensors)] if num_sensors > 1 else ["front"]
+    log = sys.stderr
+    print(f"fsd-service demo: simulating {len(sensors)} sensor(s) x 8 sweeps", file=log, flush=True)
+    clouds = {sid: sim_frames(1000 * i, 8, max_points) for i, sid in enumerate(sensors)}
+    env = dict(os.environ)
+    for name in ("FSD_MODE", "FSD_CONNECT", "FSD_ZENOH_CONFIG", "ZENOH_CONFIG"):
+        env.pop(name, None)
+    worker = subprocess.Popen(cmd, env=env, stderr=None if not quiet else subprocess.DEVNULL)
+    summary = DemoSummary()
+    try:
+        settings = load_client_settings(mode="peer", connect=[endpoint], listen=[], zenoh_config=None)
+        with _open_when_listening(settings, worker, port, ready_timeout_s) as session:
+            listener = OutputListener(session)
+            deadline = time.monotonic() + ready_timeout_s
+            while True:
+                replies = query_health(session, worker_id, 1.0)
+                if any(r.state == "ready" for r in replies):
+                    summary.model = (
+                        f"{replies[0].model.name} {replies[0].model.version} ({replies[0].model.preset})"
+                    )
+                    break
+                if worker.poll() is not None or time.monotonic() > deadline:
+                    raise StartupError(f"the worker did not become ready (exit code {worker.poll()})")
+            print(
+                f"fsd-service demo: worker ready; publishing {frames} sweeps/sensor at {rate_hz:g} Hz",
+                file=log,
+            )
+            stop = threading.Event()
+            report = {}
+            pub = threading.Thread(
+                target=lambda: report.update(
+                    sent=publish_clouds(
+                        session, clouds, rate_hz, frames, wait_subscriber_s=10.0, stop=stop, log=None
+                    ).sent
+                ),
+                daemon=True,
+            )
+            pub.start()
+            last_health = None
+            idle_deadline = None
+            while True:
+                item = listener.get(0.2)
+                if item is not None:
+                    kind, msg = item
+                    if kind == "detections":
+                        summary.frames_out += 1
+                        summary.per_class.update(b.label for b in msg.boxes)
+                        if not quiet:
+                            print(format_detections(msg), file=log, flush=True)
+                    elif kind == "latency":
+                        summary.age_ms.append(msg.age_ms)
+                        summary.infer_ms.append(msg.infer_ms)
+                        summary.service_ms.append(msg.service_ms)
+                    elif kind == "health" and msg.worker_id == worker_id:
+                        last_health = msg
+                if pub.is_alive():
+                    continue
+                sent = sum(report.get("sent", {}).values())
+                if last_health is not None and _settled(last_health, sent):
+                    break
+                idle_deadline = idle_deadline or time.monotonic() + 120.0
+                if time.monotonic() > idle_deadline or worker.poll() is not None:
+                    break
+            summary.frames_in = sum(report.get("sent", {}).values())
+            worker.send_signal(signal.SIGTERM)
+            summary.worker_exit = worker.wait(60)
+            while (item := listener.get(0.5)) is not None:  # the final 'stopped' health
+                if item[0] == "health" and item[1].worker_id == worker_id:
+                    last_health = item[1]
+            listener.close()
+        if last_health is not None:
+            summary.dropped = sum(s.dropped for s in last_health.sensors)
+            summary.rejected = sum(s.rejected for s in last_health.sensors)
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+            worker.wait(10)
+    for line in summary.lines():
+        print(line)
+    ok = summary.frames_out > 0 and summary.worker_exit == 0
+    return 0 if ok else 1
+
+
+def _settled(health, sent: int) -> bool:
+    """Every published sweep has been processed, dropped or rejected."""
+    recv = sum(s.received for s in health.sensors)
+    done = sum(s.processed + s.dropped + s.rejected for s in health.sensors)
+    return recv >= sent and done == recv
+
+
+class _open_when_listening:
+    """Context manager: wait until the worker's port accepts TCP, then open the client session."""
+
+    def __init__(self, settings, worker: subprocess.Popen, port: int, timeout_s: float):
+        self.settings, self.worker, self.port, self.timeout_s = settings, worker, port, timeout_s
+        self.session = None
+
+    def __enter__(self):
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            if self.worker.poll() is not None:
+                raise StartupError(f"the worker exited with code {self.worker.returncode} before listening")
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise StartupError(f"the worker did not listen on port {self.port}") from None
+                time.sleep(0.1)
+        self.session = open_session(self.settings)
+        return self.session
+
+    def __exit__(self, *exc) -> None:
+        self.session.close()

@@ -1,0 +1,126 @@
+"""The simulator's public API: determinism, splits, label format, sensor styles, presets."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import SMALL
+from shapely.geometry import Polygon
+
+from fsd.sim import SimConfig, SimDataset, simulate, simulate_frame
+from fsd.sim.scene import rect_corners, rects_overlap
+from fsd.sim.sensors import sample_sensor
+from fsd.structures import CLASS_NAMES
+
+#: Label-size ranges of the issue (l, w, h), widened by the 5 cm label margin.
+SIZES = {
+    "car": ((3.8, 5.2), (1.6, 2.0), (1.4, 1.8)),
+    "truck": ((8.0, 12.0), (2.3, 2.6), (3.0, 4.0)),
+    "bus": ((10.0, 18.0), (2.45, 2.6), (3.0, 3.6)),
+    "pedestrian": ((0.5, 0.9), (0.5, 0.8), (1.5, 1.9)),
+    "cyclist": ((1.6, 1.9), (0.5, 0.8), (1.5, 1.9)),
+}
+
+
+def test_same_seed_same_bytes_and_different_seeds_differ():
+    a, b, c = simulate_frame(3, SMALL), simulate_frame(3, SMALL), simulate_frame(4, SMALL)
+    for name in ("points", "boxes", "labels", "num_points"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes()
+    assert a.points.shape != c.points.shape or a.points.tobytes() != c.points.tobytes()
+    assert a.boxes.tobytes() != c.boxes.tobytes()
+
+
+def test_frame_format():
+    f = simulate_frame(1, SMALL)
+    assert f.points.dtype == np.float32 and f.points.ndim == 2 and f.points.shape[1] == 4
+    assert f.boxes.dtype == np.float32 and f.boxes.shape[1] == 7
+    assert f.labels.dtype == np.int64 and set(f.labels.tolist()) <= set(range(len(CLASS_NAMES)))
+    assert f.points[:, 3].min() >= 0.0 and f.points[:, 3].max() <= 1.0
+    assert np.all(f.boxes[:, 6] >= -np.pi) and np.all(f.boxes[:, 6] < np.pi)
+    np.testing.assert_array_equal(f.canonical_from_sensor, np.eye(4))
+    assert f.name == "sim-1"
+
+
+def test_label_sizes_follow_the_class_ranges():
+    seen = set()
+    cfg = replace(SMALL, num_trucks=(2, 2), num_buses=(2, 2))
+    for seed in range(3):
+        f = simulate_frame(seed, cfg)
+        for box, label in zip(f.boxes, f.labels, strict=True):
+            name = CLASS_NAMES[label]
+            seen.add(name)
+            for value, (lo, hi), extra in zip(box[3:6], SIZES[name], (0.1, 0.1, 0.05), strict=True):
+                assert lo - 1e-4 <= value <= hi + extra + 1e-4, (name, box)
+    assert seen == set(CLASS_NAMES)
+
+
+def test_footprints_never_overlap_shapely_oracle():
+    res = simulate(2, SMALL)
+    rects = res.scene.footprints
+    polys = [Polygon(c) for c in rect_corners(rects)]
+    for i in range(len(polys)):
+        for j in range(i + 1, len(polys)):
+            assert not polys[i].intersects(polys[j]) or polys[i].intersection(polys[j]).area < 1e-9, (i, j)
+
+
+def test_rects_overlap_matches_shapely():
+    rng = np.random.default_rng(0)
+    rects = np.column_stack(
+        [rng.uniform(-5, 5, (300, 2)), rng.uniform(0.3, 6, (300, 2)), rng.uniform(-np.pi, np.pi, 300)]
+    )
+    polys = [Polygon(c) for c in rect_corners(rects)]
+    got = rects_overlap(rects[0], rects[1:])
+    want = [polys[0].intersects(p) for p in polys[1:]]
+    np.testing.assert_array_equal(got, want)
+    assert rects_overlap(rects[0], np.zeros((0, 5))).shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "style, beams, lo, hi",
+    [("vlp32", 32, -25, 15), ("hdl64", 64, -24.9, 2), ("os128", 128, -25, 15), ("hdl32", 32, -30.67, 10.67)],
+)
+def test_sensor_presets(style, beams, lo, hi):
+    s = sample_sensor(np.random.default_rng(0), SimConfig().with_sensor(style))
+    assert s.style == style and s.num_beams == beams
+    el = np.rad2deg(s.elevations)
+    assert np.all(np.diff(el) > 0)
+    assert el.min() == pytest.approx(lo, abs=0.2) and el.max() == pytest.approx(hi, abs=0.2)
+    assert 1.6 <= s.mount_height <= 2.0
+
+
+def test_random_sensor_varies_across_seeds():
+    styles = {sample_sensor(np.random.default_rng(i), SimConfig()).style for i in range(40)}
+    heights = {round(sample_sensor(np.random.default_rng(i), SimConfig()).mount_height, 3) for i in range(10)}
+    assert styles == {"vlp32", "hdl64", "os128", "hdl32"}
+    assert len(heights) == 10
+
+
+def test_max_rays_caps_density():
+    s = sample_sensor(np.random.default_rng(0), replace(SimConfig(), sensor="os128", max_rays=20_000))
+    assert s.num_rays <= 20_000 + 128
+
+
+def test_splits_are_disjoint_and_indexable():
+    train, val, test = (SimDataset(s, 1000, SMALL) for s in ("train", "val", "test"))
+    seeds = [{d.seed(i) for i in range(len(d))} for d in (train, val, test)]
+    assert not (seeds[0] & seeds[1]) and not (seeds[1] & seeds[2]) and not (seeds[0] & seeds[2])
+    assert len(train) == 1000
+    assert val[0].name == "sim-1000000" and test[-1].name == "sim-2000999"
+    with pytest.raises(IndexError):
+        train[1000]
+    with pytest.raises(ValueError):
+        SimDataset("dev", 3)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        SimDataset("train", 1_000_001)
+    assert len(SimDataset("val", 0)) == 0
+
+
+def test_training_preset_is_small():
+    cfg = SimConfig.training()
+    for seed in range(2):
+        f = simulate_frame(seed, cfg)
+        assert 10_000 <= len(f.points) <= 45_000
+        assert np.hypot(f.boxes[:, 0], f.boxes[:, 1]).max() <= cfg.scene_range_m
+        assert (f.num_points >= 5).sum() >= 5

@@ -1,0 +1,57 @@
+"""Training: a run interrupted and resumed ends with exactly the weights of an uninterrupted run."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from fsd.config import PRESETS
+from fsd.data.sources import SimTrainSource
+from fsd.sim import SimConfig
+from fsd.train import TrainConfig, train
+
+SIM = replace(SimConfig.training(), scene_range_m=25.0, max_range_m=30.0, max_rays=8000)
+CFG = replace(PRESETS["tiny"], grouping=replace(PRESETS["tiny"].grouping, warmup_steps=2, buffer_steps=2))
+
+
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+@pytest.fixture
+def one_thread():
+    """Multi-threaded CPU reductions are not bitwise reproducible even between two uninterrupted runs;
+    with one thread every kernel is deterministic, so resume must be exact."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_resume_gives_identical_weights(tmp_path, one_thread):
+    source = SimTrainSource(3, SIM, augment=True, db_frames=3)
+    tcfg = TrainConfig(steps=4, batch_size=1, num_frames=3, ckpt_every=100, log_every=1, lr=1e-3)
+    full = train(CFG, source, tmp_path / "full", tcfg, progress=False)
+    train(CFG, source, tmp_path / "split", tcfg, progress=False, stop_after=2)
+    assert torch.load(tmp_path / "split" / "last.pt", weights_only=False)["step"] == 2
+    resumed = train(CFG, source, tmp_path / "split", tcfg, progress=False)
+    a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"parameter {k} differs after resume"
+    log = (tmp_path / "split" / "log.csv").read_text().splitlines()
+    assert log[0].startswith("step,loss,loss_sem") and len(log) == 5  # header + 4 steps
+
+
+def test_training_changes_weights(tmp_path):
+    source = SimTrainSource(2, SIM, augment=False)
+    tcfg = TrainConfig(steps=2, batch_size=1, num_frames=2, ckpt_every=100, lr=1e-3)
+    torch.manual_seed(tcfg.seed)
+    from fsd.model.fsd import FSD
+
+    init = FSD(CFG).state_dict()
+    out = _weights(train(CFG, source, tmp_path / "run", tcfg, progress=False))
+    changed = [k for k in init if not torch.equal(init[k], out[k])]
+    assert len(changed) > len(init) // 2
