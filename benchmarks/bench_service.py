@@ -140,7 +140,7 @@ def bench_overhead(checkpoint: str, device: str, num_points: int, frames: int) -
             congestion_control=__import__("zenoh").CongestionControl.BLOCK,
         )
         wait_matching([pub], 10)
-        e2e, infer, service, decode = [], [], [], []
+        e2e, infer, service, decode, queued, publish = [], [], [], [], [], []
         for seq in range(frames + 2):
             stamp = time.time_ns()
             pub.put(encode_cloud(cloud, "bench", "f", stamp, seq))
@@ -152,6 +152,8 @@ def bench_overhead(checkpoint: str, device: str, num_points: int, frames: int) -
             infer.append(det.timing.infer_ms)
             service.append(lat.service_ms)
             decode.append(lat.decode_ms)
+            queued.append(lat.queue_ms)
+            publish.append(lat.publish_ms)
         overhead = np.array(e2e) - np.array(infer)
         return {
             "points": num_points,
@@ -162,6 +164,8 @@ def bench_overhead(checkpoint: str, device: str, num_points: int, frames: int) -
             "overhead_ms_p99": pct(overhead, 99),
             "in_worker_overhead_ms_p50": pct(np.array(service) - np.array(infer), 50),
             "decode_ms_p50": pct(decode, 50),
+            "queue_ms_p50": pct(queued, 50),
+            "publish_ms_p50": pct(publish, 50),
         }
     finally:
         w.close()
@@ -251,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n== service overhead, {r['points']} points, {r['frames']} frames, closed loop (ms) ==")
         print(f"e2e p50 {r['e2e_ms_p50']:.2f} | model p50 {r['infer_ms_p50']:.2f} | overhead p50 "
               f"{r['overhead_ms_p50']:.2f} p99 {r['overhead_ms_p99']:.2f} | in-worker {r['in_worker_overhead_ms_p50']:.2f}"
-              f" | decode {r['decode_ms_p50']:.2f}")  # fmt: skip
+              f" | decode {r['decode_ms_p50']:.2f} | queue {r['queue_ms_p50']:.2f} | publish {r['publish_ms_p50']:.2f}")  # fmt: skip
     clouds = sim_frames(0, 8, args.stream_points) if parts & {"sensors", "batch"} else []
     header = f"{'sensors':>7} {'batch':>5} {'pub':>5} {'proc':>5} {'drop%':>6} {'fps':>6} {'age p50':>8} {'age p99':>8} {'model':>7} {'bs':>4}"
 

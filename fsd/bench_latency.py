@@ -45,6 +45,14 @@ def run_latency(args) -> dict:
         cloud, source = default_cloud()
     model, preset, weights = load_model(args.checkpoint or args.preset, args.device)
     model.eval()
+    if getattr(args, "saturate", False):
+        # every point is a foreground candidate: the per-frame caps bound the cost (worst case)
+        k = model.cfg.num_classes
+        model.cfg = replace(
+            model.cfg,
+            grouping=replace(model.cfg.grouping, score_thresh=(0.0,) * k),
+            test=replace(model.cfg.test, score_thresh=0.0),
+        )
     batch = make_batch([cloud], model.cfg.in_channels, args.device)
     batch = replace(batch, profile=True)
     rss_before = peak_rss_mb()
@@ -77,6 +85,7 @@ def run_latency(args) -> dict:
         peak = peak_rss_mb()
     return {
         "preset": preset,
+        "saturated_caps": bool(getattr(args, "saturate", False)),
         "weights": weights,
         "device": args.device if not args.device.startswith("cuda") else torch.cuda.get_device_name(),
         "threads": torch.get_num_threads(),

@@ -81,8 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--format", default=None, help="reader format of --input (default: inferred)")
     p.add_argument(
-        "--sim-seeds", default="0", help="seeds of simulated 200 m scenes, comma-separated ('' = none)"
+        "--sim-seeds",
+        default=None,
+        help="seeds of simulated 200 m scenes, comma-separated (default: none, or 0 when there is no real input)",
     )
+    p.add_argument("--no-real", action="store_true", help="skip the real sweep (simulated scenes only)")
     p.add_argument("--runs", type=int, default=3, help="timed forwards per (model, range)")
     p.add_argument("--warmup", type=int, default=1, help="untimed forwards before timing")
     p.add_argument("--device", default="cpu")

@@ -15,6 +15,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a detector")
     tr.add_argument("--preset", default="cpu", help="model preset: cpu, paper, tiny")
     tr.add_argument("--variant", default=None, choices=["plain", "agg", "nogc", "full", "dense"])
+    tr.add_argument("--dense-range", type=float, default=51.2, help="dense variant: BEV grid half-size, m")
+    tr.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     tr.add_argument("--data", default="sim", help="training data (sim)")
     tr.add_argument("--steps", type=int, default=1000)
     tr.add_argument("--batch-size", type=int, default=2)
@@ -56,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--device", default="cpu")
     la.add_argument("--threads", type=int, default=None)
     la.add_argument("--json", default=None)
+    la.add_argument("--saturate", action="store_true", help="thresholds at 0: measure the cost at the caps")
     bsub.add_parser("range", help="FSD vs dense counterpart across perception ranges", add_help=False)
     return parser
 
@@ -67,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
 
         return bench_range_main(argv[2:])
     args = build_parser().parse_args(argv)
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.command == "train":
         from fsd.tasks import run_train
 

@@ -60,7 +60,7 @@ class Detector:
         self.preset = preset
         self.device = str(device)
         self.source = source
-        self.name = f"fsd-{model.cfg.variant}"
+        self.name = "dense-centerpoint" if hasattr(model, "dense_cfg") else f"fsd-{model.cfg.variant}"
         self.version = __version__
         self.class_names = model.cfg.class_names
 
@@ -73,9 +73,33 @@ class Detector:
         return split_output(self.model(batch), len(clouds), self.class_names)
 
 
-def save_checkpoint(path: str | Path, model: FSD, preset: str, extra: dict | None = None) -> None:
-    """Write {"config", "preset", "model", **extra} with torch.save."""
-    payload = {"config": config_to_dict(model.cfg), "preset": preset, "model": model.state_dict()}
+def model_payload(model) -> dict:
+    """What a checkpoint needs to rebuild a model: its config (and the dense counterpart's, if any)."""
+    from dataclasses import asdict
+
+    payload = {"config": config_to_dict(model.cfg), "model": model.state_dict()}
+    if hasattr(model, "dense_cfg"):
+        payload["dense"] = asdict(model.dense_cfg)
+    return payload
+
+
+def build_from_payload(ckpt: dict):
+    """FSD (or the dense counterpart) from a checkpoint payload, weights loaded."""
+    cfg = config_from_dict(ckpt["config"])
+    if "dense" in ckpt:
+        from fsd.model.dense import DenseConfig, DenseDetector
+
+        dense = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["dense"].items()}
+        model = DenseDetector(cfg, DenseConfig(**dense))
+    else:
+        model = FSD(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def save_checkpoint(path: str | Path, model, preset: str, extra: dict | None = None) -> None:
+    """Write {"config", ["dense"], "preset", "model", **extra} with torch.save."""
+    payload = {**model_payload(model), "preset": preset}
     payload.update(extra or {})
     torch.save(payload, Path(path))
 
@@ -97,9 +121,7 @@ def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD, str, str]
             f"checkpoint {path} not found; pass a checkpoint path or a preset name ({', '.join(PRESETS)})"
         )
     ckpt = torch.load(path, map_location=device, weights_only=False)
-    cfg = config_from_dict(ckpt["config"])
-    model = FSD(cfg).to(device)
-    model.load_state_dict(ckpt["model"])
+    model = build_from_payload(ckpt).to(device)
     return model, ckpt.get("preset", "custom"), str(path)
 
 

@@ -15,7 +15,14 @@ def run_train(args):
     if args.data != "sim":
         raise SystemExit(f"--data {args.data!r}: only 'sim' training data is supported")
     cfg = PRESETS[args.preset]
-    if args.variant:
+    factory = None
+    if args.variant == "dense":
+        from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
+
+        cfg = with_range(cfg, args.dense_range)
+        dense_cfg = DENSE_PRESETS[args.preset if args.preset in DENSE_PRESETS else "cpu"]
+        factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
+    elif args.variant:
         cfg = cfg.with_variant(args.variant)
     tcfg = TrainConfig(
         steps=args.steps,
@@ -25,11 +32,18 @@ def run_train(args):
         num_frames=args.num_frames,
         ckpt_every=args.ckpt_every,
         augment=not args.no_augment,
-        extra={"preset": args.preset, "variant": cfg.variant},
+        extra={"preset": args.preset, "variant": args.variant or cfg.variant},
     )
     source = SimTrainSource(args.num_frames, augment=tcfg.augment)
     return train(
-        cfg, source, args.out, tcfg, device=args.device, resume=not args.no_resume, preset_name=args.preset
+        cfg,
+        source,
+        args.out,
+        tcfg,
+        device=args.device,
+        resume=not args.no_resume,
+        preset_name=args.preset,
+        model_factory=factory,
     )
 
 

@@ -208,19 +208,18 @@ def train(
 
 
 def _save_state(path: Path, model, opt, sched, scaler, step: int, preset: str, tcfg: TrainConfig) -> None:
-    from fsd.config import config_to_dict
+    from fsd.detector import model_payload
 
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
-            "model": model.state_dict(),
+            **model_payload(model),
             "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(),
             "scaler": scaler.state_dict(),
             "step": step,
             "rng_cpu": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "config": config_to_dict(model.cfg),
             "preset": preset,
             "train": asdict(tcfg),
         },

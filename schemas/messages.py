@@ -18,6 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field
 #: Lifecycle of a worker (DESIGN.md house rule 10).
 WorkerState = Literal["starting", "ready", "draining", "stopped"]
 
+#: How a worker decides which sensors it serves: shared among live workers, or a fixed list / key.
+Sharding = Literal["dynamic", "static"]
+
 #: Autoware-style diagnostic level: ok; warn when processing exceeds a threshold; error when it stays over.
 DiagnosticLevel = Literal["ok", "warn", "error"]
 
@@ -140,7 +143,10 @@ class LatencyV1(_Wire):
 
 
 class SensorStatsV1(_Wire):
-    """Counters of one sensor since the worker started: received = processed + dropped + rejected + pending."""
+    """Counters of one sensor since the worker started.
+
+    ``received == processed + dropped + rejected + not_owned + queue_depth + in_flight`` at every instant.
+    """
 
     sensor_id: str = Field(description="Sensor id taken from the key expression, e.g. 'front'.")
     key: str = Field(description="Last zenoh key the sensor's clouds arrived on.")
@@ -151,6 +157,11 @@ class SensorStatsV1(_Wire):
     )
     rejected: int = Field(
         ge=0, description="Messages refused with an ErrorV1 (malformed, over a limit, ...)."
+    )
+    not_owned: int = Field(
+        0,
+        ge=0,
+        description="Messages skipped undecoded because another worker owned the sensor then (scale-out).",
     )
     queue_depth: int = Field(ge=0, description="Clouds waiting in the sensor's inbox now.")
     in_flight: int = Field(ge=0, description="Clouds taken from the inbox whose detections are not out yet.")
@@ -204,6 +215,18 @@ class HealthV1(_Wire):
     max_batch: int = Field(ge=1, description="Largest batch the worker forms.")
     max_wait_ms: float = Field(ge=0.0, description="Longest the batcher waits to fill a batch, ms.")
     sensors: tuple[SensorStatsV1, ...] = Field(description="Per-sensor counters, sorted by sensor_id.")
+    sharding: Sharding = Field(
+        "dynamic",
+        description="dynamic: sensors shared among live workers by rendezvous hashing; static: a fixed set.",
+    )
+    owned_sensors: tuple[str, ...] = Field(
+        (),
+        description="Sensors this worker serves now, sorted: the seen ones it owns (dynamic) or its list (static).",
+    )
+    members: tuple[str, ...] = Field(
+        (),
+        description="Live worker ids of the dynamic pool as this worker sees them, itself included, sorted.",
+    )
     errors_not_published: int = Field(
         0, ge=0, description="ErrorV1 messages dropped because the error outbox was full."
     )

@@ -62,6 +62,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--sensors", help='per-sensor settings as JSON, e.g. \'[{"sensor_id":"kitti","z_offset":1.73}]\''
     )
     run.add_argument(
+        "--sharding",
+        choices=["dynamic", "static"],
+        help="dynamic (default): share sensors with the live workers; static: every sensor of --input-key",
+    )
+    run.add_argument(
+        "--static-sensors",
+        help="static sharding: serve exactly these sensor ids, comma list (e.g. front,rear)",
+    )
+    run.add_argument("--membership-key", help="liveliness prefix of the dynamic pool (default fsd/workers)")
+    run.add_argument(
         "--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch"
     )
 
@@ -144,6 +154,9 @@ def _run(args: argparse.Namespace) -> int:
         drain_timeout_s=args.drain_timeout_s,
         warmup_points=args.warmup_points,
         sensors=sensors,
+        sharding=args.sharding,
+        static_sensors=args.static_sensors,
+        membership_key=args.membership_key,
         debug_extra_latency_ms=args.debug_extra_latency_ms,
     )
     return run_worker(settings)

@@ -1,8 +1,9 @@
 """Worker health: lifecycle state, per-sensor counters and an Autoware-style processing-time diagnostic.
 
-Counters obey ``received == processed + dropped + rejected + queue_depth + in_flight`` at every instant
-(all updates happen under one lock), so once the worker is idle ``received == processed + dropped +
-rejected`` exactly. The diagnostic follows ``autoware_lidar_centerpoint``: warn when the last processing
+Counters obey ``received == processed + dropped + rejected + not_owned + queue_depth + in_flight`` at every
+instant (all updates happen under one lock), so once the worker is idle ``received == processed + dropped +
+rejected + not_owned`` exactly. ``not_owned`` counts clouds skipped undecoded because another worker owned
+the sensor (scale-out); it is never mixed with ``dropped`` (latest-wins backpressure). The diagnostic follows ``autoware_lidar_centerpoint``: warn when the last processing
 time exceeds ``warn_ms``; error when it has stayed over for longer than ``error_after_ms``.
 """
 
@@ -11,8 +12,12 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from schemas import DiagnosticV1, ErrorV1, HealthV1, ModelInfoV1, SensorStatsV1, WorkerState
+
+if TYPE_CHECKING:
+    from service.membership import Ownership
 
 
 @dataclass
@@ -24,6 +29,7 @@ class _Counters:
     processed: int = 0
     dropped: int = 0
     rejected: int = 0
+    not_owned: int = 0
     queued: int = 0
     in_flight: int = 0
     last_seq: int | None = None
@@ -124,6 +130,18 @@ class Monitor:
                 counters.received += 1
             self.last_error = error
 
+    def not_owned(self, sensor_id: str, key: str) -> None:
+        """A message arrived for a sensor another worker owns; it was skipped before decoding."""
+        with self._lock:
+            counters = self._get(sensor_id, key)
+            counters.received += 1
+            counters.not_owned += 1
+
+    def sensor_ids(self) -> tuple[str, ...]:
+        """Every sensor seen so far, sorted."""
+        with self._lock:
+            return tuple(sorted(self._sensors))
+
     def queued(self, sensor_id: str, key: str, displaced: bool) -> None:
         """A valid cloud arrived and entered the inbox; displaced tells whether it pushed an older one out.
 
@@ -171,8 +189,17 @@ class Monitor:
             counters.last_seq = seq
             counters.last_stamp_ns = stamp_ns
 
-    def health(self) -> HealthV1:
-        """The HealthV1 report now."""
+    def health(self, ownership: Ownership | None = None) -> HealthV1:
+        """The HealthV1 report now; ownership (if given) fills sharding, owned_sensors and members."""
+        if ownership is None:
+            scale: dict = {}
+        else:
+            seen = self.sensor_ids()
+            scale = dict(
+                sharding=ownership.sharding,
+                owned_sensors=ownership.owned(seen),
+                members=ownership.members(),
+            )
         with self._lock:
             sensors = tuple(
                 SensorStatsV1(
@@ -182,6 +209,7 @@ class Monitor:
                     processed=c.processed,
                     dropped=c.dropped,
                     rejected=c.rejected,
+                    not_owned=c.not_owned,
                     queue_depth=c.queued,
                     in_flight=c.in_flight,
                     last_seq=c.last_seq,
@@ -201,4 +229,5 @@ class Monitor:
                 sensors=sensors,
                 errors_not_published=self.errors_not_published,
                 last_error=self.last_error,
+                **scale,
             )

@@ -139,6 +139,14 @@ class ZenohSettings(BaseSettings):
     def _lists(cls, value: Any) -> Any:
         return _split_list(value)
 
+    @model_validator(mode="after")
+    def _clients_listen_only_when_asked(self) -> ZenohSettings:
+        # zenoh clients do bind their listen endpoints: several client workers on one host (scale-out)
+        # would all fight for the peer default tcp/127.0.0.1:7447. A client listens only when told to.
+        if self.mode == "client" and "listen" not in self.model_fields_set:
+            object.__setattr__(self, "listen", [])
+        return self
+
     @field_validator("zenoh_config")
     @classmethod
     def _config_exists(cls, value: Path | None) -> Path | None:
@@ -184,6 +192,47 @@ class WorkerSettings(ZenohSettings):
         0.0, ge=0.0, description="Testing aid: sleep this long after each batch to emulate a slow model, ms."
     )
     sensors: tuple[SensorSettings, ...] = Field((), description="Per-sensor transforms, first match wins.")
+    sharding: Literal["dynamic", "static"] = Field(
+        "dynamic",
+        description="Sensor ownership: 'dynamic' shares sensors among live workers (liveliness membership, "
+        "rendezvous hashing); 'static' takes every sensor of input_key, or exactly static_sensors.",
+    )
+    static_sensors: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Static sharding: the sensor ids this worker serves (comma list); implies sharding=static.",
+    )
+    membership_key: str = Field(
+        "fsd/workers", description="Liveliness prefix of the dynamic pool: tokens <key>/<worker_id>."
+    )
+
+    @field_validator("static_sensors", mode="before")
+    @classmethod
+    def _sensor_list(cls, value: Any) -> Any:
+        return _split_list(value)
+
+    @field_validator("membership_key")
+    @classmethod
+    def _membership_key(cls, value: str) -> str:
+        import zenoh
+
+        value = value.rstrip("/")
+        if not value or any(c in value for c in "*$?#"):
+            raise ValueError(
+                f"membership_key {value!r} must be a concrete key (no wildcards), e.g. 'fsd/workers'"
+            )
+        try:
+            zenoh.KeyExpr(value)
+        except zenoh.ZError as exc:
+            raise ValueError(f"membership_key {value!r} is not a zenoh key: {exc}") from None
+        return value
+
+    @model_validator(mode="after")
+    def _static_implies_sharding(self) -> WorkerSettings:
+        if self.static_sensors and self.sharding != "static":
+            if "sharding" in self.model_fields_set:
+                raise ValueError("static_sensors needs sharding='static' (or leave sharding unset)")
+            object.__setattr__(self, "sharding", "static")
+        return self
 
     @field_validator("checkpoint")
     @classmethod

@@ -1,8 +1,8 @@
 """zenoh edge of the service: session config from settings, encodings and QoS of every stream.
 
 QoS (reference/zenoh.md §5): clouds are published with BLOCK congestion control (DROP loses fragmented
-multi-MB messages through a router); the worker's small outputs use DROP with REAL_TIME priority and
-express so they overtake queued cloud fragments. ``transport/unicast/lowlatency`` is never enabled: it
+multi-MB messages through a router); the worker's small outputs use BLOCK too (DROP's 1 ms patience lost
+some on a starved CPU) with REAL_TIME priority and express so they overtake queued cloud fragments. ``transport/unicast/lowlatency`` is never enabled: it
 cannot carry fragmented messages.
 """
 

@@ -2,12 +2,14 @@
 
 Threads (DESIGN.md house rule 9: zenoh is an edge):
 
-- zenoh's subscriber thread runs ``_on_cloud``: copy the payload, decode and validate it (bounded, no
-  zenoh calls, no waiting), then put it in the per-sensor latest-wins inbox or queue an ErrorV1.
-- the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, hand the
-  results to the outbox.
-- the outbox thread is the only one that publishes: detections + latency, errors, health every period,
-  and replies to health queries (queued by the queryable callback) on the concrete key.
+- zenoh's subscriber thread runs ``_on_cloud``: skip (undecoded, counted ``not_owned``) a cloud of a
+  sensor another worker owns (service.membership), else copy the payload, decode and validate it (bounded,
+  no zenoh calls, no waiting), then put it in the per-sensor latest-wins inbox or queue an ErrorV1.
+- zenoh's liveliness subscriber thread updates the live member set of the dynamic pool (never blocks).
+- the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, publish
+  each cloud's DetectionsV1 and LatencyV1 (no hand-off to another thread: one less wake-up per frame).
+- the outbox thread publishes errors (queued by the subscriber callback), health every period, and
+  replies to health queries (queued by the queryable callback) on the concrete key.
 - the main thread opens the session, waits for a signal and runs the lifecycle
   starting -> ready -> draining -> stopped.
 """
@@ -28,6 +30,7 @@ from service.codec import CloudRejected, DecodedCloud, decode_cloud
 from service.convert import detections_message, model_info
 from service.health import Monitor
 from service.inbox import LatestInbox, collect_batch
+from service.membership import Membership, Ownership, StaticOwnership, worker_from_key
 from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
@@ -80,7 +83,17 @@ class Worker:
         self._subscriber = None
         self._queryable = None
         self._token = None
+        self._liveliness_sub = None
         self._threads: list[threading.Thread] = []
+        self.ownership: Ownership
+        if settings.sharding == "static":
+            self.ownership = StaticOwnership(settings.worker_id, settings.static_sensors)
+        else:
+            self.ownership = Membership(
+                settings.worker_id,
+                settings.membership_key,
+                on_change=lambda: self._outbox.put(("health", None)),
+            )
 
     # ----------------------------------------------------------------------------------------- lifecycle
     def start(self, ready_timeout_s: float = 600.0) -> None:
@@ -107,10 +120,32 @@ class Worker:
                 self._abort()
                 raise self._startup_error or StartupError("the model did not become ready in time")
         # Intake starts only once the model is warm: no cloud waits behind the model load.
+        if isinstance(self.ownership, Membership):
+            self._join_pool(self.ownership)
         self._subscriber = self._session.declare_subscriber(s.input_key, self._on_cloud)
-        self._token = self._session.liveliness().declare_token(f"fsd/workers/{s.worker_id}")
+        if isinstance(self.ownership, Membership):
+            self._token = self._session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
         self.monitor.set_state("ready")
         self._outbox.put(("health", None))
+
+    def _join_pool(self, membership: Membership, timeout_s: float = 2.0) -> None:
+        """Watch the pool's tokens (history subscriber), then list the live ones once before intake starts.
+
+        The subscriber's history arrives asynchronously; the get makes sure the first cloud is already judged
+        against the full member set (otherwise a joining worker would briefly think it owns everything).
+        """
+        pattern = f"{self.settings.membership_key}/*"
+        self._liveliness_sub = self._session.liveliness().declare_subscriber(
+            pattern, membership.on_sample, history=True
+        )
+        since_ns = time.monotonic_ns()
+        found = []
+        for reply in self._session.liveliness().get(pattern, timeout=timeout_s):
+            if reply.ok is not None:
+                member = worker_from_key(self.settings.membership_key, str(reply.ok.key_expr))
+                if member is not None:
+                    found.append(member)
+        membership.seed(found, since_ns)
 
     @property
     def health_query_key(self) -> str:
@@ -149,6 +184,9 @@ class Worker:
         self._close()
 
     def _close(self) -> None:
+        if self._liveliness_sub is not None:
+            self._liveliness_sub.undeclare()
+            self._liveliness_sub = None
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
@@ -160,7 +198,9 @@ class Worker:
     def _small_qos() -> dict:
         return {
             "encoding": JSON,
-            "congestion_control": zenoh.CongestionControl.DROP,
+            # BLOCK, not DROP: under CPU starvation DROP lost small outputs here (its 1 ms wait_before_drop);
+            # outputs are small and published from the outbox thread, so a slow consumer never stalls the model.
+            "congestion_control": zenoh.CongestionControl.BLOCK,
             "priority": zenoh.Priority.REAL_TIME,
             "express": True,
         }
@@ -173,6 +213,9 @@ class Worker:
         sensor_id = sensor_from_key(self.settings.input_key, key)
         if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
             self._reject_unknown(key, sensor_id)
+            return
+        if not self.ownership.owns(sensor_id):  # before decoding: another worker serves this sensor
+            self.monitor.not_owned(sensor_id, key)
             return
         try:
             cloud = decode_cloud(sample.payload.to_bytes(), self._limits)
@@ -280,7 +323,7 @@ class Worker:
                 infer_ms=infer_ms,
             )
             msg = detections_message(det, item.cloud.msg, self.settings.worker_id, model, timing)
-            self._outbox.put(("detections", _Result(sid, item, msg)))
+            self._publish_detections(_Result(sid, item, msg))  # on this thread: no extra hand-off
 
     # --------------------------------------------------------------------------------------- outbox thread
     def _outbox_loop(self) -> None:
@@ -294,9 +337,7 @@ class Worker:
                 kind, item = "tick", None
             if kind == "stop":
                 return
-            if kind == "detections":
-                self._publish_detections(item)
-            elif kind == "error":
+            if kind == "error":
                 with self._errors_lock:
                     self._errors_pending -= 1
                 self._pub_err.put(item.model_dump_json())
@@ -332,13 +373,21 @@ class Worker:
 
     def _publish_health(self) -> None:
         if self._session is not None:
-            self._pub_health.put(self.monitor.health().model_dump_json())
+            self._pub_health.put(self.monitor.health(self.ownership).model_dump_json())
 
     def _reply_health(self, query: zenoh.Query) -> None:
         try:
-            query.reply(self.health_query_key, self.monitor.health().model_dump_json(), encoding=JSON)
+            health = self.monitor.health(self.ownership)
+            query.reply(self.health_query_key, health.model_dump_json(), encoding=JSON)
         finally:
             query.drop()
+
+
+def _sharding_line(ownership: Ownership) -> str:
+    if isinstance(ownership, StaticOwnership):
+        which = ", ".join(sorted(ownership.sensors)) or "every sensor of the input key"
+        return f"static sharding: {which}"
+    return f"dynamic sharding over {ownership.membership_key}/*: members {list(ownership.members())}"
 
 
 def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log=sys.stderr) -> int:
@@ -373,7 +422,8 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         info = worker.monitor.model
         print(
             f"fsd-service: ready: {info.name} {info.version} on {info.device}; listening on {settings.listen}, "
-            f"clouds from {settings.input_key!r}; health at {worker.health_query_key!r}",
+            f"clouds from {settings.input_key!r}; health at {worker.health_query_key!r}; "
+            f"{_sharding_line(worker.ownership)}",
             file=log,
             flush=True,
         )
@@ -382,9 +432,8 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         print("fsd-service: draining", file=log, flush=True)
         drained = worker.stop()
         counts = worker.monitor.health().sensors
-        total = {
-            k: sum(getattr(s, k) for s in counts) for k in ("received", "processed", "dropped", "rejected")
-        }
+        kinds = ("received", "processed", "dropped", "rejected", "not_owned")
+        total = {k: sum(getattr(s, k) for s in counts) for k in kinds}
         print(
             f"fsd-service: stopped ({'drained' if drained else 'drain timed out'}): {total}",
             file=log,

@@ -45,15 +45,25 @@ def overfit(frame, steps: int, lr: float, seed: int = 0):
 
 def test_tiny_model_overfits_one_frame(small_frames):
     frame = small_frames[0]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # deterministic kernels; the small ops gain nothing from a second thread
+    try:
+        _check_overfit(frame)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _check_overfit(frame):
     t0 = time.process_time()
-    _, first, last, out, targets = overfit(frame, steps=220, lr=5e-3)
+    _, first, last, out, targets = overfit(frame, steps=360, lr=8e-3)
     cpu_s = time.process_time() - t0
     assert last < first / 10, f"loss fell from {first:.3f} to {last:.3f} only"
     assert len(out.boxes) > 0
     iou = iou_3d(targets.boxes, out.boxes)  # [M, D]
     best = iou.max(dim=1).values
     matched_label = out.labels[iou.argmax(dim=1)]
-    vehicles = targets.labels <= 2
-    assert bool((best[vehicles] >= 0.5).all()), f"vehicle IoUs {best[vehicles].tolist()}"
-    assert bool((matched_label[vehicles] == targets.labels[vehicles]).all())
+    well_seen = torch.as_tensor(frame.num_points[frame.num_points >= 5] >= 100)  # same order as targets
+    assert bool((best[well_seen] >= 0.5).all()), f"IoUs with the ground truth {best.tolist()}"
+    assert float(best.median()) >= 0.5, f"IoUs with the ground truth {best.tolist()}"
+    assert torch.equal(matched_label, targets.labels)
     print(f"overfit: loss {first:.3f} -> {last:.3f}, IoUs {best.tolist()}, cpu {cpu_s:.0f} s")

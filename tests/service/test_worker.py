@@ -136,14 +136,19 @@ def test_batch_of_four_matches_batch_of_one(worker, session_to, clouds) -> None:
     for i, pub in enumerate(pubs):  # all four inside one max_wait window
         pub.put(encode_cloud(clouds[i], sensors[i], "f", 1, 0))
     batched = {d.sensor_id: d for d in out.collect(DetectionsV1, 4)}
-    assert set(batched) == set(sensors)
+    assert set(batched) == set(sensors), (
+        batched.keys(),
+        query_health(session, worker.worker_id, 2.0),
+        worker.log(),
+    )
     assert max(d.timing.batch_size for d in batched.values()) >= 2
     singles = {}
     for i, pub in enumerate(pubs):  # one at a time: batches of one
         pub.put(encode_cloud(clouds[i], sensors[i], "f", 1, 1))
-        (d,) = out.collect(DetectionsV1, 1)
-        assert d.timing.batch_size == 1
-        singles[d.sensor_id] = d
+        got = out.collect(DetectionsV1, 1)
+        assert len(got) == 1, (query_health(session, worker.worker_id, 2.0), worker.log())
+        assert got[0].timing.batch_size == 1
+        singles[got[0].sensor_id] = got[0]
     for sid in sensors:
         a = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, b.score, b.label_id] for b in batched[sid].boxes])
         b = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, b.score, b.label_id] for b in singles[sid].boxes])
@@ -202,25 +207,31 @@ def test_slow_model_keeps_staleness_near_one_frame(checkpoint, tmp_path, session
         session = session_to(w.endpoint)
         out = Outputs(session)
         pub = cloud_publisher(session, "fast")
-        period = 0.04  # 25 Hz against a model of >= 4 Hz
+        period = 0.04  # 25 Hz against a model of at most 4 Hz
         n = 40
+        stamps = []
         t_next = time.monotonic()
         for seq in range(n):
-            pub.put(encode_cloud(clouds[seq % len(clouds)], "fast", "f", time.time_ns(), seq))
+            stamps.append(time.time_ns())
+            pub.put(encode_cloud(clouds[seq % len(clouds)], "fast", "f", stamps[-1], seq))
             t_next += period
             time.sleep(max(0.0, t_next - time.monotonic()))
-        h = settle(session, "slow", n)
+        h = settle(session, "slow", n, timeout_s=60)
         dets = out.drain(DetectionsV1, 0.5)
+        lats = out.drain(LatencyV1, 0.1)
         (s,) = h.sensors
         assert s.received == n and s.received == s.processed + s.dropped + s.rejected
         assert s.dropped > n // 2 and s.rejected == 0  # the model could not keep up: most were dropped
-        assert s.last_seq == n - 1  # the newest cloud is always the one served
+        assert s.last_seq == n - 1  # the newest cloud is the one served last
         seqs = [d.seq for d in dets]
         assert seqs == sorted(seqs) and len(seqs) == s.processed
-        queue_ms = np.array([d.timing.queue_ms for d in dets])
-        # latest-wins: a cloud waits at most about one frame period (+ scheduling), never a backlog
-        assert np.median(queue_ms) < 3 * period * 1e3, queue_ms
-        assert queue_ms.max() < 350, queue_ms
+        assert len(lats) == s.processed
+        for lat in lats:
+            # When its batch started, the served cloud was the newest one there was: no cloud published more
+            # than a frame period earlier was newer (a FIFO would serve ever older clouds).
+            started_ns = lat.stamp_ns + (lat.age_ms - lat.service_ms + lat.queue_ms) * 1e6
+            newer = [q for q in range(lat.seq + 1, n) if stamps[q] < started_ns - period * 1e9]
+            assert not newer, (lat, newer)
     finally:
         assert w.terminate() == 0
 
