@@ -274,10 +274,6 @@ class Bus:
         with self.lock:
             return [s for s in self.seen if s.recv >= t]
 
-    def published_after(self, t: float) -> set[tuple[str, int]]:
-        with self.lock:
-            return {k for k, when in self.published.items() if when >= t}
-
     def wait(self, predicate, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -422,6 +418,15 @@ def _first_after(seen: list[Seen], sensor: str, workers: set[str]) -> float | No
     return min(times) if times else None
 
 
+def _lost(bus: Bus, sensors: list[str], since: float) -> list[tuple[str, int]]:
+    """Frames of sensors published from since until 1 s ago that no worker processed."""
+    until = time.monotonic() - 1.0  # younger frames may still be in flight
+    done = {(x.sensor, x.seq) for x in bus.since(since)}
+    with bus.lock:
+        sent = [k for k, t in bus.published.items() if since <= t <= until and k[0] in sensors]
+    return sorted(k for k in sent if k not in done)
+
+
 def test_steady_state_every_frame_is_processed_by_exactly_one_worker(cluster: Cluster) -> None:
     live = cluster.live()
     owners = cluster.owners(live)
@@ -500,13 +505,12 @@ def test_sigkill_moves_the_victims_sensors_to_survivors_within_3s(cluster: Clust
     # Once taken over, every frame is processed at most once.
     late = [x for x in seen if cluster.bus.published[(x.sensor, x.seq)] > t_kill + max(takeover.values())]
     assert max(Counter((x.sensor, x.seq) for x in late).values()) == 1
-    skipped = [k for k in cluster.bus.published_after(t_kill) if k[0] in moved]
-    lost = [k for k in skipped if k not in {(x.sensor, x.seq) for x in seen}]
+    lost = _lost(cluster.bus, moved, t_kill - 1.0)
     _report(
         "sigkill",
         takeover_max_s=f"{max(takeover.values()):.3f}",
         takeover_s={s: round(t, 3) for s, t in takeover.items()},
-        frames_lost_after_kill=len(lost),
+        frames_lost=len(lost),
         rate_hz=RATE_HZ,
     )
 
@@ -570,6 +574,7 @@ def test_a_hung_worker_loses_its_sensors_after_the_lease(cluster: Cluster) -> No
         "sigstop",
         takeover_max_s=f"{max(takeover.values()):.3f}",
         takeover_s={s: round(t, 3) for s, t in takeover.items()},
+        frames_lost=len(_lost(cluster.bus, moved, t_stop - 1.0)),
         rejoin_after_sigcont_s=f"{t_back:.3f}",
     )
 
