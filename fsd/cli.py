@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--batch-size", type=int, default=4)
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--json", default=None, help="write the metrics JSON here")
+    ev.add_argument(
+        "--variant", default=None, choices=["nogc"], help="inference-time ablation of a full checkpoint"
+    )
 
     de = sub.add_parser("detect", help="detect objects in one point-cloud file")
     de.add_argument("--input", required=True)
@@ -83,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "eval":
         from fsd.tasks import run_eval
 
-        result, table = run_eval(args.checkpoint, args.data, args.frames, args.device, args.batch_size)
+        result, table = run_eval(
+            args.checkpoint, args.data, args.frames, args.device, args.batch_size, args.variant
+        )
         print(table)
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))

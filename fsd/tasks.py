@@ -55,19 +55,27 @@ def predict_frames(detector, frames, batch_size: int = 4):
     return out
 
 
-def run_eval(checkpoint: str, data: str, frames: int | None, device: str = "cpu", batch_size: int = 4):
-    """`fsd eval`: metrics dict and a Markdown table."""
+def run_eval(
+    checkpoint: str,
+    data: str,
+    frames: int | None,
+    device: str = "cpu",
+    batch_size: int = 4,
+    variant: str | None = None,
+):
+    """`fsd eval`: metrics dict and a Markdown table. variant="nogc" skips group correction at inference."""
     from fsd.data.sources import eval_frames
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate, format_table
 
-    detector = load_detector(checkpoint, device)
+    detector = load_detector(checkpoint, device, **({"variant": variant} if variant else {}))
     test_frames = eval_frames(data, frames)
     t0 = time.time()
     preds = predict_frames(detector, test_frames, batch_size)
     result = evaluate(preds, test_frames, detector.class_names)
     result["checkpoint"] = checkpoint
     result["data"] = data
+    result["variant"] = detector.cfg.variant
     result["seconds"] = round(time.time() - t0, 1)
     return result, format_table(result)
 

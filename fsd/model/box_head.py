@@ -1,7 +1,11 @@
 """Box head (FSD Sec. 3.3): ONE prediction per group from its pooled features.
 
 Outputs class logits [G, K] (every group is scored for every class) and a regression [G, 8]:
-centre offset from the group centre (3), log size (3), sin and cos of yaw (2).
+centre offset from the group centre (3), log size (3), sin and cos of twice the yaw (2).
+
+The heading is regressed modulo pi: vehicles on a road point either way along it, so sin/cos of the yaw itself
+have bimodal targets whose L1 optimum is a meaningless average (a first training run learned a constant yaw).
+Twice the yaw makes both directions one target; boxes are symmetric, so IoU and centre metrics are unaffected.
 """
 
 from __future__ import annotations
@@ -20,8 +24,8 @@ def encode_box(boxes: Tensor, base: Tensor) -> Tensor:
         [
             boxes[:, :3] - base,
             torch.log(boxes[:, 3:6].clamp_min(1e-3)),
-            torch.sin(boxes[:, 6:7]),
-            torch.cos(boxes[:, 6:7]),
+            torch.sin(2 * boxes[:, 6:7]),
+            torch.cos(2 * boxes[:, 6:7]),
         ],
         dim=1,
     )
@@ -30,7 +34,7 @@ def encode_box(boxes: Tensor, base: Tensor) -> Tensor:
 def decode_box(reg: Tensor, base: Tensor) -> Tensor:
     """Boxes [G, 7] from regression [G, 8] and base points [G, 3]."""
     size = torch.exp(reg[:, 3:6].clamp(max=4.0))  # [G, 3], sizes up to e^4 m
-    yaw = torch.atan2(reg[:, 6], reg[:, 7])[:, None]
+    yaw = 0.5 * torch.atan2(reg[:, 6], reg[:, 7])[:, None]  # in [-pi/2, pi/2]
     return torch.cat([base + reg[:, :3], size, yaw], dim=1)
 
 

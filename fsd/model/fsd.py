@@ -193,11 +193,17 @@ class FSD(nn.Module):
     def _group_losses(
         self, cls_logits: Tensor, reg: Tensor, groups, targets: Targets, group_feats: Tensor
     ) -> dict[str, Tensor]:
-        w = self.cfg.loss
+        """L_cls and L_reg: a group is positive if its centre lies inside a ground-truth box."""
         if groups.num_groups == 0:
             z = zero_loss(cls_logits, reg, group_feats)
             return {"loss_cls": z, "loss_reg": z}
         box = first_containing_box(groups.group_center, groups.group_batch, targets)  # [G]
+        return self._box_losses(cls_logits, reg, groups.group_center, box, targets)
+
+    def _box_losses(
+        self, cls_logits: Tensor, reg: Tensor, base: Tensor, box: Tensor, targets: Targets
+    ) -> dict[str, Tensor]:
+        """Focal class loss and weighted L1 regression of one box per element; box [R] is -1 or a GT index."""
         pos = box >= 0
         k = self.cfg.num_classes
         labels = torch.where(pos, targets.labels[box.clamp_min(0)], torch.full_like(box, k))
@@ -205,12 +211,12 @@ class FSD(nn.Module):
         num_pos = max(1.0, float(pos.sum()))
         cls = sigmoid_focal_loss(cls_logits, onehot, 0.25, 2.0) / num_pos
         if bool(pos.any()):
-            target = encode_box(targets.boxes[box[pos]], groups.group_center[pos])  # [G+, 8]
+            target = encode_box(targets.boxes[box[pos]], base[pos])  # [R+, 8]
             weights = torch.tensor(REG_WEIGHTS, device=reg.device)
             reg_loss = ((reg[pos] - target).abs() * weights).sum() / num_pos
         else:
             reg_loss = zero_loss(reg)
-        return {"loss_cls": w.cls * cls, "loss_reg": w.reg * reg_loss}
+        return {"loss_cls": self.cfg.loss.cls * cls, "loss_reg": self.cfg.loss.reg * reg_loss}
 
     def _correction_losses(
         self, res: Tensor, iou_logits: Tensor, nonempty: Tensor, rois: BoxPredictions, targets: Targets
@@ -249,21 +255,8 @@ class FSD(nn.Module):
         boxes = decode_box(reg, base)
         scores, labels = cls_logits.sigmoid().max(dim=1)
         if targets is not None:
-            k = self.cfg.num_classes
-            box = first_containing_box(base, voxel_batch, targets)
-            pos = box >= 0
-            lab = torch.where(pos, targets.labels[box.clamp_min(0)], torch.full_like(box, k))
-            onehot = F.one_hot(lab, k + 1)[:, :k].to(cls_logits.dtype)
-            num_pos = max(1.0, float(pos.sum()))
-            losses["loss_cls"] = (
-                self.cfg.loss.cls * sigmoid_focal_loss(cls_logits, onehot, 0.25, 2.0) / num_pos
-            )
-            if bool(pos.any()):
-                target = encode_box(targets.boxes[box[pos]], base[pos])
-                weights = torch.tensor(REG_WEIGHTS, device=reg.device)
-                losses["loss_reg"] = self.cfg.loss.reg * ((reg[pos] - target).abs() * weights).sum() / num_pos
-            else:
-                losses["loss_reg"] = zero_loss(reg)
+            box = first_containing_box(base, voxel_batch, targets)  # [V]
+            losses.update(self._box_losses(cls_logits, reg, base, box, targets))
         keep = scores > self.cfg.test.score_thresh
         keep &= rank_within(voxel_batch, torch.where(keep, scores, -1.0)) < 4 * self.cfg.test.max_det
         return BoxPredictions(boxes[keep].detach(), scores[keep].detach(), labels[keep], voxel_batch[keep])
