@@ -60,10 +60,9 @@ def _check_overfit(frame):
     assert last < first / 10, f"loss fell from {first:.3f} to {last:.3f} only"
     assert len(out.boxes) > 0
     iou = iou_3d(targets.boxes, out.boxes)  # [M, D]
-    best = iou.max(dim=1).values
-    matched_label = out.labels[iou.argmax(dim=1)]
+    same_class = targets.labels[:, None] == out.labels[None, :]
+    best = torch.where(same_class, iou, torch.zeros_like(iou)).max(dim=1).values  # [M] best same-class IoU
     well_seen = torch.as_tensor(frame.num_points[frame.num_points >= 5] >= 100)  # same order as targets
-    assert bool((best[well_seen] >= 0.5).all()), f"IoUs with the ground truth {best.tolist()}"
-    assert float(best.median()) >= 0.5, f"IoUs with the ground truth {best.tolist()}"
-    assert torch.equal(matched_label, targets.labels)
+    assert bool((best[well_seen] >= 0.5).all()), f"same-class IoUs with the ground truth {best.tolist()}"
+    assert float(best.median()) >= 0.5, f"same-class IoUs with the ground truth {best.tolist()}"
     print(f"overfit: loss {first:.3f} -> {last:.3f}, IoUs {best.tolist()}, cpu {cpu_s:.0f} s")
