@@ -187,7 +187,10 @@ def test_decode_reads_box_at_peak():
     heat = torch.full((1, k, hgt, wid), -10.0)
     reg = torch.zeros(1, 8, hgt, wid)
     heat[0, 2, 40, 10] = 3.0  # bus at row 40 (y), column 10 (x)
-    reg[0, :, 40, 10] = torch.tensor([0.1, -0.2, 1.5, math.log(12.0), math.log(2.5), math.log(3.0), 1.0, 0.0])
+    reg[0, :, 40, 10] = torch.tensor(
+        [0.1, -0.2, 1.5, math.log(12.0), math.log(2.5), math.log(3.0), 0.0, -1.0]
+    )
+    # the last two channels are sin and cos of twice the yaw (heading modulo pi): 2 * yaw = pi
     dets = model._decode(heat, reg)
     assert len(dets.boxes) == 1 and int(dets.labels[0]) == 2
     x = -25.6 + (10 + 0.5) * 0.8 + 0.1

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import ROOT, WorkerProcess, clean_env, free_port
 
 from schemas import DetectionsV1, HealthV1
 from service.codec import encode_cloud
@@ -38,8 +39,6 @@ from service.membership import (
 from service.settings import load_client_settings, load_worker_settings
 from service.tools import query_health
 from service.transport import MSGPACK, open_session
-
-from .conftest import ROOT, WorkerProcess, clean_env, free_port
 
 # ----------------------------------------------------------------------------------- rendezvous hashing
 

@@ -17,13 +17,12 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import ROOT, clean_env, start_worker
 
 from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1
 from service.codec import encode_cloud
 from service.tools import query_health
 from service.transport import MSGPACK
-
-from .conftest import ROOT, clean_env, start_worker
 
 
 class Outputs:
