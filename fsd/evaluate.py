@@ -50,19 +50,21 @@ class _Outcome:
     counted: np.ndarray
 
 
+def _cumulative(tp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative true and false positives [D] of score-sorted detections."""
+    tp = np.asarray(tp, dtype=bool)
+    return np.cumsum(tp), np.cumsum(~tp)
+
+
 def voc_ap(tp: np.ndarray, num_gt: int) -> float:
     """All-point interpolated AP (PASCAL VOC 2010+): area under the precision envelope.
 
     tp: [D] bool, detections already sorted by descending score (ignored detections removed);
     num_gt: number of non-ignored GT. Returns nan when num_gt == 0.
     """
-    if num_gt == 0:
-        return math.nan
-    if len(tp) == 0:
-        return 0.0
-    tp = np.asarray(tp, dtype=bool)
-    cum_tp = np.cumsum(tp)
-    cum_fp = np.cumsum(~tp)
+    if num_gt == 0 or len(tp) == 0:
+        return math.nan if num_gt == 0 else 0.0
+    cum_tp, cum_fp = _cumulative(tp)
     recall = cum_tp / num_gt
     precision = cum_tp / (cum_tp + cum_fp)
     mrec = np.concatenate([[0.0], recall, [1.0]])
@@ -77,13 +79,9 @@ def av2_ap(tp: np.ndarray, num_gt: int, num_samples: int = AV2_RECALL_SAMPLES) -
 
     tp: [D] bool sorted by descending score; num_gt: evaluated GT. Returns nan when num_gt == 0.
     """
-    if num_gt == 0:
-        return math.nan
-    if len(tp) == 0:
-        return 0.0
-    tp = np.asarray(tp, dtype=bool)
-    cum_tp = np.cumsum(tp)
-    cum_fp = np.cumsum(~tp)
+    if num_gt == 0 or len(tp) == 0:
+        return math.nan if num_gt == 0 else 0.0
+    cum_tp, cum_fp = _cumulative(tp)
     precision = cum_tp / (cum_tp + cum_fp + np.finfo(float).eps)
     recall = cum_tp / num_gt
     precision = np.maximum.accumulate(precision[::-1])[::-1]
