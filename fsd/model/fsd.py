@@ -111,10 +111,16 @@ class FSD(nn.Module):
             stats.update(timer.times)
             return FSDOutput(dets.boxes, dets.scores, dets.labels, dets.batch, losses, stats)
 
-        point_feats = torch.cat(
-            [broadcast(voxel_feats, p2v), xyz - broadcast(centers, p2v)], dim=1
-        )  # [N, C+3]
-        seg_logits, vote_codes = self.seg_head(point_feats)  # [N, K], [N, K, 3]
+        # point feature = voxel feature ++ offset to the voxel centre, [N, C+3]; it is never materialised for
+        # all N points: the head's first layer multiplies the voxel part per voxel, later stages gather rows
+        offset = xyz - broadcast(centers, p2v)  # [N, 3]
+
+        def point_feats(idx: Tensor) -> Tensor:
+            return torch.cat([voxel_feats.index_select(0, p2v[idx]), offset[idx]], dim=1)  # [P, C+3]
+
+        seg_logits, vote_codes = self.seg_head.forward_parts(
+            [(voxel_feats, p2v), (offset, None)]
+        )  # [N, K], [N, K, 3]
         offsets = decode_vote(vote_codes)  # [N, K, 3]
         timer.mark("heads")
         if targets is not None:
@@ -129,7 +135,7 @@ class FSD(nn.Module):
             [xyz / torch.tensor(cfg.sir.xyz_norm, device=device), points[:, 3:]], dim=1
         )  # [N, R0]
         class_vote = vote_codes[gidx, groups.group_class[p2g]].detach()  # [P, 3]
-        feats = torch.cat([point_feats[gidx], seg_logits[gidx].detach(), class_vote], dim=1)  # [P, C']
+        feats = torch.cat([point_feats(gidx), seg_logits[gidx].detach(), class_vote], dim=1)  # [P, C']
         rel = xyz[gidx] - broadcast(groups.group_center, p2g)  # [P, 3]  X - p_avg(X', I)[I]
         if cfg.variant == "agg":
             h = self.agg(torch.cat([raw[gidx], feats, rel], dim=1))  # [P, W]
@@ -152,7 +158,11 @@ class FSD(nn.Module):
 
         rois = self._select_proposals(stage1, targets)
         stats["proposals"] = float(len(rois.boxes))
-        corr_feats = torch.cat([point_feats, seg_logits.detach()], dim=1)  # [N, C+3+K]
+        seg_detached = seg_logits.detach()
+
+        def corr_feats(idx: Tensor) -> Tensor:
+            return torch.cat([point_feats(idx), seg_detached[idx]], dim=1)  # [Q, C+3+K]
+
         res, iou_logits, nonempty = self.correction(xyz, raw, corr_feats, batch_idx, rois.boxes, rois.batch)
         refined = decode_residual(res, rois.boxes)  # [R, 7]
         timer.mark("correction")

@@ -7,6 +7,8 @@ proposal's boundaries, and predicts per proposal a residual to the ground truth 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 
@@ -87,12 +89,15 @@ class GroupCorrection(nn.Module):
         self,
         xyz: Tensor,
         point_raw: Tensor,
-        point_feats: Tensor,
+        point_feats: Callable[[Tensor], Tensor],
         batch_idx: Tensor,
         rois: Tensor,
         roi_batch: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Returns residual [R, 7], IoU logits [R] and the non-empty mask [R] bool."""
+        """Returns residual [R, 7], IoU logits [R] and the non-empty mask [R] bool.
+
+        point_feats(idx) gives the features [Q, C] of the points idx [Q] (gathered on demand).
+        """
         enlarged = torch.cat([rois[:, :3], rois[:, 3:6] + self.cfg.enlarge, rois[:, 6:]], dim=1)  # [R, 7]
         pidx, ridx = points_in_boxes_pairs(
             xyz, batch_idx, enlarged.detach(), roi_batch, self.cfg.max_points_per_box
@@ -100,7 +105,7 @@ class GroupCorrection(nn.Module):
         num_rois = len(rois)
         geom = proposal_geometry(xyz[pidx], rois[ridx].detach(), self.cfg.enlarge) / 10.0  # [Q, 13]
         raw = torch.cat([point_raw[pidx], geom], dim=1)  # [Q, R0 + 13]
-        _, group_feats = self.sir(raw, point_feats[pidx], geom, ridx, num_rois)  # [R, L*2W]
+        _, group_feats = self.sir(raw, point_feats(pidx), geom, ridx, num_rois)  # [R, L*2W]
         h = self.shared(group_feats)  # [R, H]
         nonempty = torch.bincount(ridx, minlength=num_rois) > 0  # [R]
         return self.res(h), self.iou(h).squeeze(1), nonempty

@@ -40,7 +40,16 @@ class SegVoteHead(nn.Module):
         nn.init.zeros_(self.vote.bias)
 
     def forward(self, point_feats: Tensor) -> tuple[Tensor, Tensor]:
-        h = self.mlp(point_feats)  # [N, H]
+        return self._heads(self.mlp(point_feats))
+
+    def forward_parts(self, parts: list[tuple[Tensor, Tensor | None]]) -> tuple[Tensor, Tensor]:
+        """The head on the concatenation of parts (x, broadcast index or None), without building it."""
+        h = self.mlp[0].forward_parts(parts)  # [N, H]
+        for layer in self.mlp[1:]:
+            h = layer(h)
+        return self._heads(h)
+
+    def _heads(self, h: Tensor) -> tuple[Tensor, Tensor]:
         seg_logits = self.seg(h)  # [N, K]
         vote_codes = self.vote(h).view(-1, self.num_classes, 3)  # [N, K, 3]
         return seg_logits, vote_codes

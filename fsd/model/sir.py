@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from fsd.model.layers import LinNormAct, mlp
-from fsd.ops.segment import broadcast, segment_max
+from fsd.ops.segment import segment_max
 
 
 class SIRLayer(nn.Module):
@@ -43,7 +43,7 @@ class SIRLayer(nn.Module):
         else:
             h1 = self.lin1(feats * self.rel_mlp(rel))  # [P, W]
         g1 = segment_max(h1, ids, num_groups)  # [G, W]
-        h2 = self.lin2(torch.cat([h1, broadcast(g1, ids)], dim=1))  # [P, W]  F_{l+1}
+        h2 = self.lin2.forward_parts([(h1, None), (g1, ids)])  # [P, W]  F_{l+1} = LNA(CAT(F'_l, p_max[I]))
         g2 = segment_max(h2, ids, num_groups)  # [G, W]
         return h2, torch.cat([g1, g2], dim=1)  # [P, W], [G, 2W]
 

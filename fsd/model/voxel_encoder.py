@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 
 from fsd.model.layers import LinNormAct
-from fsd.ops.segment import broadcast, segment_max, segment_mean
+from fsd.ops.segment import segment_max, segment_mean
 
 
 class DynamicVoxelEncoder(nn.Module):
@@ -34,19 +33,18 @@ class DynamicVoxelEncoder(nn.Module):
         """points [N, F] (in range), point_to_voxel [N] int64, voxel_centers [V, 3] -> [V, C]."""
         xyz = points[:, :3]
         mean = segment_mean(xyz, point_to_voxel, num_voxels)  # [V, 3]
-        feats = torch.cat(
-            [
-                xyz * self.xyz_scale,
-                points[:, 3:],
-                xyz - broadcast(mean, point_to_voxel),
-                xyz - broadcast(voxel_centers, point_to_voxel),
-            ],
-            dim=1,
-        )  # [N, F + 6]
-        voxel_feats = feats.new_zeros(num_voxels, self.out_channels)
-        for i, layer in enumerate(self.layers):
-            h = layer(feats)  # [N, C]
+        # layer 0 on [xyz * s, extras, xyz - mean[I], xyz - centre[I]] without building that [N, F + 6] input:
+        # the voxel-level terms are multiplied per voxel, then broadcast (same result as the concatenation)
+        first = self.layers[0]
+        w = first[0].weight  # [C, F + 6]
+        f = points.shape[1]
+        w_mean, w_centre = w[:, f : f + 3], w[:, f + 3 : f + 6]
+        voxel_term = mean @ w_mean.T + voxel_centers.to(mean.dtype) @ w_centre.T  # [V, C]
+        h = xyz @ (self.xyz_scale * w[:, :3] + w_mean + w_centre).T + points[:, 3:] @ w[:, 3:f].T  # [N, C]
+        h = h - voxel_term.index_select(0, point_to_voxel)
+        h = first[2](first[1](h))  # norm, activation
+        voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
+        for layer in self.layers[1:]:
+            h = layer.forward_parts([(h, None), (voxel_feats, point_to_voxel)])  # [N, C] of [h, pooled[I]]
             voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
-            if i < len(self.layers) - 1:
-                feats = torch.cat([h, broadcast(voxel_feats, point_to_voxel)], dim=1)  # [N, 2C]
         return voxel_feats
