@@ -281,23 +281,22 @@ def _explain(exc: ValidationError, what: str) -> StartupError:
     return StartupError("\n".join(lines))
 
 
-def load_worker_settings(**overrides: Any) -> WorkerSettings:
-    """WorkerSettings from env + overrides (CLI flags; None values are ignored); StartupError when invalid."""
+def _load(cls: type[BaseSettings], label: str, overrides: dict[str, Any]):
+    """cls from env + overrides (CLI flags; None values are ignored); StartupError naming `label` when invalid."""
     given = {k: v for k, v in overrides.items() if v is not None}
     try:
-        return WorkerSettings(**given)
+        return cls(**given)
     except ValidationError as exc:
-        raise _explain(exc, "worker settings") from None
+        raise _explain(exc, label) from None
     except (ValueError, json.JSONDecodeError) as exc:
-        raise StartupError(f"invalid worker settings: {exc}") from None
+        raise StartupError(f"invalid {label}: {exc}") from None
+
+
+def load_worker_settings(**overrides: Any) -> WorkerSettings:
+    """WorkerSettings from env + overrides (CLI flags; None values are ignored); StartupError when invalid."""
+    return _load(WorkerSettings, "worker settings", overrides)
 
 
 def load_client_settings(**overrides: Any) -> ClientSettings:
     """ClientSettings from env + overrides (CLI flags; None values are ignored); StartupError when invalid."""
-    given = {k: v for k, v in overrides.items() if v is not None}
-    try:
-        return ClientSettings(**given)
-    except ValidationError as exc:
-        raise _explain(exc, "client settings") from None
-    except (ValueError, json.JSONDecodeError) as exc:
-        raise StartupError(f"invalid client settings: {exc}") from None
+    return _load(ClientSettings, "client settings", overrides)

@@ -153,6 +153,14 @@ def points_to_frame(
     return make_frame(pts, np.zeros((0, BOX_DIM)), np.zeros(0, np.int64), z_offset_transform(offset), name)
 
 
+def _existing_file(path: Path) -> Path:
+    """path as a Path, or FileNotFoundError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such point file: {path}")
+    return path
+
+
 def read_npy(
     path: Path,
     columns: tuple[int, int, int, int | None] = (0, 1, 2, 3),
@@ -160,9 +168,7 @@ def read_npy(
     ground_z_offset: GroundOffset | None = None,
 ) -> Frame:
     """A ``.npy`` point array [N, >=3] as an unlabelled canonical Frame (no intensity column -> 0)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such point file: {path}")
+    path = _existing_file(path)
     data = np.load(path, allow_pickle=False)
     if data.ndim != 2 or data.shape[1] < 3:
         raise ValueError(f"{path}: expected an array [N, >=3], got shape {data.shape}")
@@ -180,9 +186,7 @@ def read_bin(
     ground_z_offset: GroundOffset | None = None,
 ) -> Frame:
     """A raw headerless ``.bin`` of ``num_columns`` values per point (little-endian float32 by default)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such point file: {path}")
+    path = _existing_file(path)
     flat = np.fromfile(path, dtype=np.dtype(dtype))
     if num_columns < 3 or len(flat) % num_columns:
         raise ValueError(
