@@ -26,6 +26,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--no-augment", action="store_true")
     tr.add_argument("--no-resume", action="store_true")
+    tr.add_argument(
+        "--init",
+        help="fine-tune: start from this checkpoint's weights and architecture (new optimiser and LR schedule)",
+    )
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 

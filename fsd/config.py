@@ -21,6 +21,7 @@ class VoxelConfig:
     voxel_size: tuple[float, float, float] = (0.32, 0.32, 6.0)  # pillars, as the paper's SST encoder
     pc_range: tuple[float, float, float, float, float, float] = (-204.8, -204.8, -1.0, 204.8, 204.8, 5.0)
     vfe_channels: tuple[int, ...] = (64, 64)  # DynamicVFE point-MLP widths, each followed by max pooling
+    norm: Literal["ln", "bn"] = "bn"  # BatchNorm as the official DynamicVFE (folded into the linear at test)
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,9 @@ class HeadConfig:
     """Per-point segmentation + voting head (Sec. 3.2)."""
 
     hidden: tuple[int, ...] = (128, 128)
-    focal_gamma: float = 2.0
-    focal_alpha: float = 0.25
+    norm: Literal["ln", "bn"] = "bn"  # BatchNorm as the official VoteSegHead (folded into the linear at test)
+    focal_gamma: float = 3.0  # official seg focal loss: gamma 3, alpha 0.8 (weights the rare foreground up)
+    focal_alpha: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,7 @@ class CorrectionConfig:
     num_layers: int = 6
     width: int = 128
     enlarge: float = 0.5  # added to l, w and h of each proposal, m
+    geometry_scale: float = 0.1  # the 13-d point-to-proposal geometry (metres) is multiplied by this
     max_points_per_box: int = 256
     head_hidden: int = 256
     pos_iou: tuple[float, ...] = (0.5, 0.5, 0.5, 0.35, 0.35)  # proposal positive if 3D IoU >= this
@@ -140,17 +143,27 @@ CPU = FSDConfig(
     voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(32, 64)),
     encoder=EncoderConfig(d_model=64, num_heads=4, num_blocks=2, ffn_dim=128, grouping="flat", flat_group=64),
     head=HeadConfig(hidden=(64, 64)),
-    grouping=GroupingConfig(max_fg_per_class=4000, max_groups=200, warmup_steps=300, buffer_steps=600),
+    grouping=GroupingConfig(
+        # coarser vote cells and links than the paper's for ped/cyclist/large vehicles: 0.4 m pillars vote less
+        # precisely (a first run's pedestrian votes spread ~0.15 m, so 5 cm cells rarely held 2 votes)
+        cluster_cell=(0.3, 0.5, 0.5, 0.1, 0.2),
+        link_dist=(0.6, 1.5, 1.5, 0.25, 0.4),
+        max_fg_per_class=4000,
+        max_groups=200,
+        warmup_steps=300,
+        buffer_steps=600,
+    ),
     sir=SIRConfig(width=64, head_hidden=128),
     correction=CorrectionConfig(
-        width=64, num_layers=6, head_hidden=128, max_proposals=150, train_proposals=48, max_points_per_box=128
+        width=64, num_layers=6, head_hidden=128, max_proposals=150, train_proposals=48, max_points_per_box=64
     ),
 )
 
 TINY = FSDConfig(
-    voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(16, 32)),
+    # LayerNorm in the point layers: a few-hundred-step overfit never settles BatchNorm running statistics
+    voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(16, 32), norm="ln"),
     encoder=EncoderConfig(d_model=32, num_heads=2, num_blocks=1, ffn_dim=64, grouping="bucket"),
-    head=HeadConfig(hidden=(32, 32)),
+    head=HeadConfig(hidden=(32, 32), norm="ln"),
     grouping=GroupingConfig(max_fg_per_class=2000, max_groups=100, warmup_steps=20, buffer_steps=20),
     sir=SIRConfig(width=32, head_hidden=64),
     correction=CorrectionConfig(
@@ -174,6 +187,8 @@ def config_from_dict(data: dict) -> FSDConfig:
 
     def build(cls, values: dict):
         kwargs = {}
+        if cls in (VoxelConfig, HeadConfig) and "norm" not in values:
+            values = {**values, "norm": "ln"}  # checkpoints from before the field used LayerNorm
         for f in fields(cls):
             if f.name not in values:
                 continue

@@ -15,6 +15,17 @@ def run_train(args):
     if args.data != "sim":
         raise SystemExit(f"--data {args.data!r}: only 'sim' training data is supported")
     cfg = PRESETS[args.preset]
+    step_offset = 0
+    if getattr(args, "init", None):
+        import torch
+
+        from fsd.config import config_from_dict
+
+        init = torch.load(args.init, map_location="cpu", weights_only=False)
+        if "dense" in init:
+            raise SystemExit("--init: fine-tuning the dense counterpart is not supported")
+        cfg = config_from_dict(init["config"])  # the init checkpoint's architecture, not the preset's
+        step_offset = int(init.get("total_steps", init.get("step", 0)))
     factory = None
     if args.variant == "dense":
         from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
@@ -32,6 +43,8 @@ def run_train(args):
         num_frames=args.num_frames,
         ckpt_every=args.ckpt_every,
         augment=not args.no_augment,
+        init=getattr(args, "init", None),
+        step_offset=step_offset,
         extra={"preset": args.preset, "variant": args.variant or cfg.variant},
     )
     source = SimTrainSource(args.num_frames, augment=tcfg.augment)

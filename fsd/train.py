@@ -44,6 +44,10 @@ class TrainConfig:
     augment: bool = True
     amp: bool = True  # only used on CUDA
     min_box_points: int = 5  # ignore ground-truth boxes with fewer points
+    init: str | None = (
+        None  # start from this checkpoint's weights (a fine-tune: fresh optimiser and schedule)
+    )
+    step_offset: int = 0  # the foreground warm-up/buffer schedule counts from this step (a fine-tune's start)
     extra: dict = field(default_factory=dict)
 
 
@@ -123,6 +127,9 @@ def train(
             torch.cuda.set_device(device)
     torch.manual_seed(tcfg.seed)
     model = (model_factory or FSD)(cfg).to(device)
+    if tcfg.init:
+        init = torch.load(tcfg.init, map_location=device, weights_only=False)
+        model.load_state_dict(init["model"])  # strict: the init checkpoint must be this architecture
     opt = torch.optim.AdamW(param_groups(model, tcfg.weight_decay), lr=tcfg.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt,
@@ -166,7 +173,7 @@ def train(
             slot = (step - 1) * tcfg.batch_size * world + rank * tcfg.batch_size + j
             rng = np.random.default_rng([tcfg.seed, step, rank, j])
             frames.append(frame_source(slot % tcfg.num_frames, rng))
-        batch, targets = frames_to_batch(frames, cfg, device, step, tcfg.min_box_points)
+        batch, targets = frames_to_batch(frames, cfg, device, step + tcfg.step_offset, tcfg.min_box_points)
         with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
             output = net(batch, targets)
         loss = sum(output.losses.values())
@@ -201,7 +208,8 @@ def train(
     if rank == 0:
         sys.stderr.write("\n") if progress else None
         if step >= tcfg.steps:
-            save_checkpoint(out / "model.pt", model, preset_name, {"step": step, "train": asdict(tcfg)})
+            extra = {"step": step, "total_steps": step + tcfg.step_offset, "train": asdict(tcfg)}
+            save_checkpoint(out / "model.pt", model, preset_name, extra)
     if distributed:
         torch.distributed.destroy_process_group()
     return out / "model.pt" if step >= tcfg.steps else last

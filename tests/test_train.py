@@ -55,3 +55,29 @@ def test_training_changes_weights(tmp_path):
     out = _weights(train(CFG, source, tmp_path / "run", tcfg, progress=False))
     changed = [k for k in init if not torch.equal(init[k], out[k])]
     assert len(changed) > len(init) // 2
+
+
+def test_fine_tune_starts_from_init_weights_and_offsets_the_schedule(tmp_path, one_thread):
+    source = SimTrainSource(2, SIM, augment=False)
+    first = train(
+        CFG, source, tmp_path / "a", TrainConfig(steps=2, batch_size=1, num_frames=2), progress=False
+    )
+    ckpt = torch.load(first, weights_only=False)
+    assert ckpt["total_steps"] == 2
+    tune = TrainConfig(steps=2, batch_size=1, num_frames=2, lr=1e-3, init=str(first), step_offset=2, seed=5)
+    seen = []
+    from fsd.model.fsd import FSD
+
+    class Spy(FSD):
+        def forward(self, batch, targets=None):
+            if targets is not None:
+                seen.append(targets.step)
+            return super().forward(batch, targets)
+
+    # with a zero learning rate the fine-tune must end exactly at the init weights
+    frozen = replace(tune, lr=0.0)
+    out = train(CFG, source, tmp_path / "frozen", frozen, progress=False, model_factory=Spy)
+    a, b = _weights(first), _weights(out)
+    assert all(torch.equal(a[k], b[k]) for k in a if "running" not in k and "num_batches" not in k)
+    assert seen == [3, 4]  # the foreground schedule continues after the init run's 2 steps
+    assert torch.load(out, weights_only=False)["total_steps"] == 4

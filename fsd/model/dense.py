@@ -217,7 +217,7 @@ class DenseDetector(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.dense_cfg = dense
-        self.vfe = DynamicVoxelEncoder(cfg.in_channels, cfg.voxel.vfe_channels)
+        self.vfe = DynamicVoxelEncoder(cfg.in_channels, cfg.voxel.vfe_channels, norm=cfg.voxel.norm)
         self.backbone = DenseBackbone(self.vfe.out_channels, dense)
         self.head = CenterHead(self.backbone.out_channels, dense.head_channels, cfg.num_classes)
 

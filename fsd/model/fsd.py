@@ -60,14 +60,14 @@ class FSD(nn.Module):
         super().__init__()
         self.cfg = cfg
         k = cfg.num_classes
-        self.vfe = DynamicVoxelEncoder(cfg.in_channels, cfg.voxel.vfe_channels)
+        self.vfe = DynamicVoxelEncoder(cfg.in_channels, cfg.voxel.vfe_channels, norm=cfg.voxel.norm)
         self.encoder = SparseWindowEncoder(self.vfe.out_channels, cfg.encoder)
         point_ch = self.encoder.out_channels + 3  # voxel feature ++ offset to voxel centre
         raw_ch = cfg.in_channels  # xyz (normalised) + extra channels
         if cfg.variant == "plain":
             self.voxel_head = BoxHead(self.encoder.out_channels, cfg.sir.head_hidden, k)
             return
-        self.seg_head = SegVoteHead(point_ch, cfg.head.hidden, k)
+        self.seg_head = SegVoteHead(point_ch, cfg.head.hidden, k, norm=cfg.head.norm)
         stage1_feat_ch = point_ch + k + 3  # point features, class logits, the group's class vote
         if cfg.variant == "agg":
             self.agg = LinNormAct(raw_ch + stage1_feat_ch + 3, cfg.sir.width)

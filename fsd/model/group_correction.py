@@ -103,7 +103,9 @@ class GroupCorrection(nn.Module):
             xyz, batch_idx, enlarged.detach(), roi_batch, self.cfg.max_points_per_box
         )  # [Q], [Q]
         num_rois = len(rois)
-        geom = proposal_geometry(xyz[pidx], rois[ridx].detach(), self.cfg.enlarge) / 10.0  # [Q, 13]
+        geom = (
+            proposal_geometry(xyz[pidx], rois[ridx].detach(), self.cfg.enlarge) * self.cfg.geometry_scale
+        )  # [Q, 13]
         raw = torch.cat([point_raw[pidx], geom], dim=1)  # [Q, R0 + 13]
         _, group_feats = self.sir(raw, point_feats(pidx), geom, ridx, num_rois)  # [R, L*2W]
         h = self.shared(group_feats)  # [R, H]

@@ -48,8 +48,18 @@ def foreground_mask(
         if step is not None and cfg.buffer_steps > 0:
             buffer = cfg.buffer * max(0.0, 1.0 - (step - cfg.warmup_steps) / cfg.buffer_steps)
         idx = torch.nonzero(scores > cfg.score_thresh[cls] + buffer).flatten()
-    if len(idx) > cfg.max_fg_per_class:
-        idx = idx[rank_within(batch_idx[idx], scores[idx]) < cfg.max_fg_per_class]
+    cap = cfg.max_fg_per_class
+    if len(idx) > cap:
+        # the `cap` highest scores of each sample: one top-k per sample over its own candidates (in index
+        # order), so a frame keeps the same points alone or in a batch; cheaper than ranking every candidate
+        sample = batch_idx[idx]
+        parts = []
+        for s in torch.unique(sample):
+            own = idx[sample == s]
+            if len(own) > cap:
+                own = own[torch.topk(scores[own], cap, sorted=False).indices]
+            parts.append(own)
+        idx = torch.cat(parts)
     return torch.sort(idx).values
 
 

@@ -2,50 +2,106 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
+import torch
 from torch import Tensor, nn
 
+Norm = Literal["ln", "bn"]
 
-def linear_of_concat(linear: nn.Linear, parts: list[tuple[Tensor, Tensor | None]]) -> Tensor:
+
+def linear_of_concat(
+    linear: nn.Linear | Tensor, parts: list[tuple[Tensor, Tensor | None]], bias: Tensor | None = None
+) -> Tensor:
     """linear(cat([x if ids is None else x[ids] for x, ids in parts], dim=1)) without the concatenation.
 
     W [a; b[ids]] = W_a a + (W_b b)[ids]: a part given at group level with its broadcast index is multiplied
     before it is broadcast, so dynamic broadcast + linear costs [G, C] work instead of [N, C].
+    `linear` is an nn.Linear or a weight [C_out, C_in] (then `bias` is added when given).
     """
-    out = None
-    start = 0
-    for x, ids in parts:
-        y = x @ linear.weight[:, start : start + x.shape[1]].T  # [G or N, C_out]
+    if isinstance(linear, nn.Linear):
+        weight, bias = linear.weight, linear.bias
+    else:
+        weight = linear
+    blocks, start = [], 0
+    for x, _ in parts:
+        blocks.append(weight[:, start : start + x.shape[1]])  # [C_out, C_x]
         start += x.shape[1]
-        if ids is not None:
-            y = y.index_select(0, ids)  # [N, C_out]
+    if start != weight.shape[1]:
+        raise ValueError(f"parts have {start} channels, the layer expects {weight.shape[1]}")
+    # broadcast parts first: each is multiplied at group level (the bias joins there, a [G, C] add), then
+    # gathered; the point-level parts are accumulated into that by addmm, so no extra [N, C] pass is made
+    out = None
+    for (x, ids), w in zip(parts, blocks, strict=True):
+        if ids is None:
+            continue
+        y = x @ w.T  # [G, C_out]
+        if bias is not None:
+            y, bias = y + bias, None
+        y = y.index_select(0, ids)  # [N, C_out]
         out = y if out is None else out + y
-    if start != linear.in_features:
-        raise ValueError(f"parts have {start} channels, the layer expects {linear.in_features}")
-    return out if linear.bias is None else out + linear.bias
+    for (x, ids), w in zip(parts, blocks, strict=True):
+        if ids is not None:
+            continue
+        if out is None:
+            out = x @ w.T if bias is None else torch.addmm(bias, x, w.T)
+            bias = None
+        else:
+            out = torch.addmm(out, x, w.T)
+    return out
 
 
 class LinNormAct(nn.Sequential):
-    """Linear (no bias) -> LayerNorm -> activation, the `LinNormAct` of the SIR equations."""
+    """Linear (no bias) -> norm -> activation, the `LinNormAct` of the SIR equations.
 
-    def __init__(self, in_channels: int, out_channels: int, act: str = "relu") -> None:
+    norm="ln" is LayerNorm (SIR, as the paper); norm="bn" is BatchNorm1d (the official code's voxel encoder
+    and segmentation head). In eval mode a BatchNorm is folded into the linear layer (`fused()`), so the
+    per-point layers cost one matrix product and an activation.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, act: str = "relu", norm: Norm = "ln") -> None:
+        if norm == "bn":
+            norm_layer: nn.Module = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+        elif norm == "ln":
+            norm_layer = nn.LayerNorm(out_channels)
+        else:
+            raise ValueError(f"norm must be 'ln' or 'bn', got {norm!r}")
         super().__init__(
             nn.Linear(in_channels, out_channels, bias=False),
-            nn.LayerNorm(out_channels),
+            norm_layer,
             nn.GELU() if act == "gelu" else nn.ReLU(inplace=True),
         )
         self.out_channels = out_channels
 
+    def fused(self) -> tuple[Tensor, Tensor | None, bool]:
+        """(weight [C_out, C_in], bias [C_out] or None, norm_folded): the BatchNorm folded in eval mode."""
+        norm = self[1]
+        if isinstance(norm, nn.BatchNorm1d) and not self.training:
+            scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)  # [C_out]
+            return self[0].weight * scale[:, None], norm.bias - norm.running_mean * scale, True
+        return self[0].weight, None, False
+
+    def finish(self, y: Tensor, norm_folded: bool) -> Tensor:
+        """Norm (unless folded) and activation of a pre-activation y [N, C_out]."""
+        return self[2](y if norm_folded else self[1](y))
+
+    def forward(self, x: Tensor) -> Tensor:
+        weight, bias, folded = self.fused()
+        y = x @ weight.T if bias is None else torch.addmm(bias, x, weight.T)
+        return self.finish(y, folded)
+
     def forward_parts(self, parts: list[tuple[Tensor, Tensor | None]]) -> Tensor:
         """The layer applied to the concatenation of parts (see linear_of_concat), without building it."""
-        return self[2](self[1](linear_of_concat(self[0], parts)))
+        weight, bias, folded = self.fused()
+        return self.finish(linear_of_concat(weight, parts, bias), folded)
 
 
-def mlp(in_channels: int, hidden: tuple[int, ...], act: str = "relu") -> nn.Sequential:
+def mlp(in_channels: int, hidden: tuple[int, ...], act: str = "relu", norm: Norm = "ln") -> nn.Sequential:
     """A stack of LinNormAct layers; `.out_channels` is the last width (or the input width if empty)."""
     layers = []
     width = in_channels
     for h in hidden:
-        layers.append(LinNormAct(width, h, act))
+        layers.append(LinNormAct(width, h, act, norm))
         width = h
     seq = nn.Sequential(*layers)
     seq.out_channels = width

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from fsd.model.layers import mlp
+from fsd.model.layers import Norm, mlp
 
 
 def encode_vote(offset: Tensor) -> Tensor:
@@ -28,10 +28,12 @@ def decode_vote(code: Tensor) -> Tensor:
 class SegVoteHead(nn.Module):
     """MLP -> seg_logits [N, K] and vote codes [N, K, 3]."""
 
-    def __init__(self, in_channels: int, hidden: tuple[int, ...], num_classes: int) -> None:
+    def __init__(
+        self, in_channels: int, hidden: tuple[int, ...], num_classes: int, norm: Norm = "ln"
+    ) -> None:
         super().__init__()
         self.num_classes = num_classes
-        self.mlp = mlp(in_channels, hidden)
+        self.mlp = mlp(in_channels, hidden, norm=norm)
         self.seg = nn.Linear(self.mlp.out_channels, num_classes)
         self.vote = nn.Linear(self.mlp.out_channels, 3 * num_classes)
         nn.init.normal_(self.seg.weight, std=0.01)

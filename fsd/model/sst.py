@@ -52,19 +52,23 @@ class WindowAttentionLayer(nn.Module):
         """Attention of tokens x [V, C] within each group; returns [V, C]."""
         num_tokens, channels = x.shape
         heads = self.num_heads
-        q, k = self.qk(x + pos).chunk(2, dim=1)  # [V, C] each
-        v = self.v(x)  # [V, C]
-        qkv = torch.cat([q, k, v], dim=1)  # [V, 3C]
-        qkv = torch.cat([qkv, qkv.new_zeros(1, 3 * channels)], dim=0)  # [V + 1, 3C]; row V pads
-        out = x.new_zeros(num_tokens + 1, channels)  # [V + 1, C]
+        # [q, k] = (x + pos) W_qk^T + b_qk and v = x W_v^T + b_v as two accumulating matmuls into one [V, 3C]
+        # buffer: x [W_qk; W_v]^T + pos [W_qk; 0]^T (no concatenations of [V, C] tensors)
+        w_qkv = torch.cat([self.qk.weight, self.v.weight], dim=0)  # [3C, C]
+        b_qkv = torch.cat([self.qk.bias, self.v.bias], dim=0)  # [3C]
+        w_pos = torch.cat([self.qk.weight, torch.zeros_like(self.v.weight)], dim=0)  # [3C, C]
+        qkv = torch.addmm(torch.addmm(b_qkv, pos, w_pos.T), x, w_qkv.T)  # [V, 3C]
+        out = x.new_zeros(num_tokens + 1, channels)  # [V + 1, C]; padded queries land in row V
         for group in groups:
             num_groups, length = group.index.shape
-            g = qkv.index_select(0, group.index.flatten()).view(num_groups, length, 3, heads, -1)
+            index = group.index.flatten()  # [G * L], padding = V
+            # padding keys are masked, so they may read any real row: clamp V to V - 1 instead of padding qkv
+            g = qkv.index_select(0, index.clamp_max(num_tokens - 1)).view(num_groups, length, 3, heads, -1)
             gq, gk, gv = (g[:, :, i].transpose(1, 2) for i in range(3))  # [G, H, L, C/H]
             mask = group.valid_mask[:, None, None, :]  # [G, 1, 1, L]
             o = F.scaled_dot_product_attention(gq, gk, gv, attn_mask=mask)  # [G, H, L, C/H]
             o = o.transpose(1, 2).reshape(num_groups * length, channels)  # [G * L, C]
-            out = out.index_copy(0, group.index.flatten(), o)  # padding rows land in slot V
+            out = out.index_copy(0, index, o)
         return out[:num_tokens]  # [V, C]
 
     def forward(self, x: Tensor, pos: Tensor, groups: list[TokenGroups]) -> Tensor:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
-from fsd.model.layers import LinNormAct
+from fsd.model.layers import LinNormAct, Norm
 from fsd.ops.segment import segment_max, segment_mean
 
 
@@ -16,13 +17,15 @@ class DynamicVoxelEncoder(nn.Module):
     last concatenates the pooled feature back to its points.
     """
 
-    def __init__(self, in_channels: int, channels: tuple[int, ...], xyz_scale: float = 0.02) -> None:
+    def __init__(
+        self, in_channels: int, channels: tuple[int, ...], xyz_scale: float = 0.02, norm: Norm = "ln"
+    ) -> None:
         super().__init__()
         self.xyz_scale = xyz_scale
         layers = []
         width = in_channels + 6
         for i, c in enumerate(channels):
-            layers.append(LinNormAct(width, c))
+            layers.append(LinNormAct(width, c, norm=norm))
             width = c * 2 if i < len(channels) - 1 else c
         self.layers = nn.ModuleList(layers)
         self.out_channels = channels[-1]
@@ -36,13 +39,16 @@ class DynamicVoxelEncoder(nn.Module):
         # layer 0 on [xyz * s, extras, xyz - mean[I], xyz - centre[I]] without building that [N, F + 6] input:
         # the voxel-level terms are multiplied per voxel, then broadcast (same result as the concatenation)
         first = self.layers[0]
-        w = first[0].weight  # [C, F + 6]
+        w, bias, folded = first.fused()  # [C, F + 6], BatchNorm folded in eval mode
         f = points.shape[1]
         w_mean, w_centre = w[:, f : f + 3], w[:, f + 3 : f + 6]
         voxel_term = mean @ w_mean.T + voxel_centers.to(mean.dtype) @ w_centre.T  # [V, C]
-        h = xyz @ (self.xyz_scale * w[:, :3] + w_mean + w_centre).T + points[:, 3:] @ w[:, 3:f].T  # [N, C]
-        h = h - voxel_term.index_select(0, point_to_voxel)
-        h = first[2](first[1](h))  # norm, activation
+        if bias is not None:
+            voxel_term = voxel_term - bias
+        w_point = torch.cat([self.xyz_scale * w[:, :3] + w_mean + w_centre, w[:, 3:f]], dim=1)  # [C, F]
+        # h = points @ w_point.T - voxel_term[I] in one gather and one addmm
+        h = torch.addmm(voxel_term.index_select(0, point_to_voxel), points, w_point.T, alpha=1.0, beta=-1.0)
+        h = first.finish(h, folded)  # norm (unless folded), activation
         voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
         for layer in self.layers[1:]:
             h = layer.forward_parts([(h, None), (voxel_feats, point_to_voxel)])  # [N, C] of [h, pooled[I]]

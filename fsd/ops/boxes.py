@@ -85,9 +85,12 @@ def points_in_boxes_pairs(
 
     points: [N, 3+] metres; point_batch: [N] int64; boxes: [M, 7]; box_batch: [M] int64.
     Returns (point_idx [P] int64, box_idx [P] int64) sorted by box, then point. With max_points_per_box,
-    only the first that many points (by index) of each box are kept. Never allocates N x M: points are
-    sorted by (batch, x-cell, y) and each box searches the y-interval of its circumscribed circle in the
-    x-cells it overlaps. Host syncs: candidate counts (for chunking).
+    each box keeps that many of its points chosen by a fixed hash of the point's index within its sample
+    (`spread_order`):
+    deterministic, and spread over the whole box, where the first points by index would be one scan-line
+    segment (LiDAR clouds are stored in beam/azimuth order). Never allocates N x M: points are
+    sorted by (batch, x-cell, y) and each box searches the y-interval of its axis-aligned bounding rectangle in
+    the x-cells it overlaps. Host syncs: candidate counts (for chunking).
     """
     device = points.device
     empty = torch.zeros(0, dtype=torch.int64, device=device)
@@ -98,8 +101,12 @@ def points_in_boxes_pairs(
     bx = boxes.to(torch.float64)  # [M, 7]
     point_batch = point_batch.to(torch.int64)
     box_batch = box_batch.to(torch.int64)
-    radius = 0.5 * torch.sqrt(bx[:, 3] ** 2 + bx[:, 4] ** 2) + 1e-6  # [M] circumscribed circle (+ margin)
-    cell = max(float(2 * radius.median()), 1e-3)  # x-cell width (metres)
+    cos_b, sin_b = torch.cos(bx[:, 6]), torch.sin(bx[:, 6])  # [M]
+    half = bx[:, 3:6] / 2  # [M, 3]
+    # half extents of each rotated box's axis-aligned bounding rectangle (+ margin): the search window
+    hx = (half[:, 0] * cos_b).abs() + (half[:, 1] * sin_b).abs() + 1e-6  # [M]
+    hy = (half[:, 0] * sin_b).abs() + (half[:, 1] * cos_b).abs() + 1e-6  # [M]
+    cell = max(float(hx.median()), 1e-3)  # x-cell width (metres): a typical box spans ~3 cells
     x0 = float(pts[:, 0].min())
     y0 = float(pts[:, 1].min())
     y_span = float(pts[:, 1].max()) - y0 + 1.0
@@ -111,9 +118,9 @@ def points_in_boxes_pairs(
     sorted_key, order = torch.sort(key)
 
     # For each box, the x-cells its circle overlaps (clamped to the occupied range).
-    ix_lo = torch.floor((bx[:, 0] - radius - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
-    ix_hi = torch.floor((bx[:, 0] + radius - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
-    outside_x = (bx[:, 0] + radius < x0) | (bx[:, 0] - radius - x0 >= x_cells * cell)  # [M]
+    ix_lo = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
+    ix_hi = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
+    outside_x = (bx[:, 0] + hx < x0) | (bx[:, 0] - hx - x0 >= x_cells * cell)  # [M]
     n_cells = torch.where(outside_x, 0, ix_hi - ix_lo + 1)  # [M]
     q_box = torch.repeat_interleave(torch.arange(num_boxes, device=device), n_cells)  # [Q] box per query
     q_first = torch.cumsum(n_cells, 0) - n_cells  # [M]
@@ -124,7 +131,7 @@ def points_in_boxes_pairs(
     )  # [Q]
     q_row = (box_batch.index_select(0, q_box) * x_cells + q_cell).to(torch.float64)  # [Q]
     q_y = bx.index_select(0, q_box)[:, 1] - y0  # [Q]
-    q_r = radius.index_select(0, q_box)  # [Q]
+    q_r = hy.index_select(0, q_box)  # [Q]
     lo_key = q_row * y_span + (q_y - q_r).clamp(min=0.0)
     hi_key = q_row * y_span + (q_y + q_r).clamp(max=y_span - 0.5)
     start = torch.searchsorted(sorted_key, lo_key, side="left")  # [Q]
@@ -147,7 +154,13 @@ def points_in_boxes_pairs(
             within = torch.arange(n_pairs, device=device) - torch.repeat_interleave(seg_start, cnt)  # [P]
             cand_point = order.index_select(0, start.index_select(0, local_q) + within)  # [P]
             cand_box = q_box.index_select(0, local_q)  # [P]
-            keep = _inside(pts.index_select(0, cand_point), bx.index_select(0, cand_box))
+            # the inclusive test of _inside, with each box's cos/sin/half size computed once per box
+            d = pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box)  # [P, 3]
+            c, s_ = cos_b.index_select(0, cand_box), sin_b.index_select(0, cand_box)
+            h = half.index_select(0, cand_box)  # [P, 3]
+            keep = (d[:, 0] * c + d[:, 1] * s_).abs() <= h[:, 0]
+            keep &= (-d[:, 0] * s_ + d[:, 1] * c).abs() <= h[:, 1]
+            keep &= d[:, 2].abs() <= h[:, 2]
             keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
             point_parts.append(cand_point[keep])
             box_parts.append(cand_box[keep])
@@ -161,11 +174,26 @@ def points_in_boxes_pairs(
     box_idx = box_idx.index_select(0, perm)
     if max_points_per_box is not None:
         per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
-        box_start = torch.cumsum(per_box, 0) - per_box  # [M]
-        rank = torch.arange(box_idx.shape[0], device=device) - box_start.index_select(0, box_idx)
-        keep = rank < int(max_points_per_box)
-        point_idx, box_idx = point_idx[keep], box_idx[keep]
+        if int(per_box.max()) > int(max_points_per_box):
+            # rank within each box by the hash order, keep the lowest ranks (pairs stay sorted by box, point)
+            # hash of the index within the point's own sample, so a frame keeps the same points in any batch
+            first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
+            first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
+            local = point_idx - first.index_select(0, point_batch.index_select(0, point_idx))
+            order = torch.argsort(box_idx * (1 << 32) + spread_order(local), stable=True)
+            box_start = torch.cumsum(per_box, 0) - per_box  # [M]
+            rank = torch.empty_like(order)
+            rank[order] = torch.arange(order.shape[0], device=device) - box_start.index_select(
+                0, box_idx[order]
+            )
+            keep = rank < int(max_points_per_box)
+            point_idx, box_idx = point_idx[keep], box_idx[keep]
     return point_idx, box_idx
+
+
+def spread_order(index: Tensor) -> Tensor:
+    """A fixed pseudo-random permutation key in [0, 2^32) of int64 indices [P] (multiplicative hashing)."""
+    return (index * 2654435761 + 40503) % (1 << 32)
 
 
 def points_in_boxes(points: Tensor, boxes: Tensor) -> Tensor:

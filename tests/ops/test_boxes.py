@@ -23,6 +23,7 @@ from fsd.ops.boxes import (
     points_in_boxes,
     points_in_boxes_mask,
     points_in_boxes_pairs,
+    spread_order,
 )
 
 
@@ -150,8 +151,11 @@ def test_pairs_match_dense_mask(monkeypatch, chunk):
     assert len(ep) > 1000
     assert torch.equal(p, ep) and torch.equal(b, eb)
     p3, b3 = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=3)
-    keep = [i for i in range(len(eb)) if int((eb[:i] == eb[i]).sum()) < 3]
+    first = torch.tensor([int((pb == b).nonzero()[0]) for b in range(2)])
+    key = spread_order(ep - first[pb[ep]])
+    keep = [i for i in range(len(eb)) if int(((eb == eb[i]) & (key < key[i])).sum()) < 3]
     assert torch.equal(p3, ep[keep]) and torch.equal(b3, eb[keep])
+    assert int(torch.bincount(b3).max()) == 3
     assert torch.equal(points_in_boxes(points, boxes), _first_box(points_in_boxes_mask(points, boxes)))
 
 
