@@ -3,16 +3,16 @@
     .venv/bin/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2/model.pt --frames 60 \
         --write fsd/weights/cpu.pt
 
-Tries the final score (the IoU branch, as the paper, or sqrt(stage-1 score x IoU)) and the car/large-vehicle
-CCL link distances, scores each candidate by the mean of the quality-target APs (car / truck / bus 3D@0.5,
-pedestrian / cyclist 3D@0.25), prints one row per candidate, and with --write saves the checkpoint with the best
-settings in its config (weights untouched). The trained weights do not change, so this is not training on test.
+Tries higher foreground score thresholds (per class, coordinate descent), then one at a time longer
+car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or sqrt(stage-1
+score x IoU)); scores each candidate by the mean of the quality-target APs (car / truck / bus 3D@0.5, pedestrian / cyclist 3D@0.25),
+prints one row per candidate, and with --write saves the checkpoint with the best settings in its config
+(weights untouched). The trained weights do not change, so this is not training on test.
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 from dataclasses import replace
 
@@ -45,22 +45,55 @@ def main() -> None:
     model.eval()
     base = model.cfg
     frames = eval_frames("sim:val", args.frames)
-    g = base.grouping
-    candidates = []
-    scores = ("iou", "product") if base.variant == "full" else (base.test.final_score,)
-    for final, scale in itertools.product(scores, (1.0, 1.5)):
-        links = tuple(d * scale if i < 3 else d for i, d in enumerate(g.link_dist))  # vehicles only
-        cfg = replace(base, test=replace(base.test, final_score=final), grouping=replace(g, link_dist=links))
-        candidates.append(({"final_score": final, "vehicle_link_scale": scale}, cfg))
     results = []
-    for settings, cfg in candidates:
+
+    names = base.class_names
+
+    def run(settings: dict) -> dict:
+        g = base.grouping
+        scales = settings["fg_thresh_scale"]
+        thr = tuple(min(0.9, t * scales[i]) for i, t in enumerate(g.score_thresh))
+        links = tuple(d * settings["vehicle_link_scale"] if i < 3 else d for i, d in enumerate(g.link_dist))
+        cfg = replace(
+            base,
+            test=replace(base.test, final_score=settings["final_score"]),
+            grouping=replace(g, score_thresh=thr, link_dist=links),
+        )
         model.cfg = cfg
         preds = predict_frames(Detector(model, preset, "cpu", args.checkpoint), frames, 4)
         metrics = evaluate(preds, frames, cfg.class_names)
         value = objective(metrics)
         per = {c: round(100 * metrics["classes"][c]["ap_3d"][t], 1) for c, t in TARGETS}
         print(f"{settings} objective {100 * value:.1f} {per}", flush=True)
-        results.append({"settings": settings, "objective": value, "ap": per, "config": cfg})
+        row = {"settings": dict(settings), "objective": value, "ap": per, "config": cfg}
+        results.append(row)
+        return row
+
+    # 1. foreground thresholds, coordinate descent: each class in turn tries higher thresholds with the others
+    #    fixed (classes interact: every group is scored for every class, so loose pedestrian groups on a car
+    #    become car false positives)
+    k = len(names)
+    best_row = run(
+        {"fg_thresh_scale": (1.0,) * k, "vehicle_link_scale": 1.0, "final_score": base.test.final_score}
+    )
+    for c in range(k):
+        for scale in (1.5, 2.0):
+            scales = tuple(
+                scale if i == c else s for i, s in enumerate(best_row["settings"]["fg_thresh_scale"])
+            )
+            row = run({**best_row["settings"], "fg_thresh_scale": scales})
+            if row["objective"] > best_row["objective"]:
+                best_row = row
+    # 2. then, one at a time: longer vehicle links, the other final score
+    options = {"vehicle_link_scale": (1.5,)}
+    if base.variant == "full":
+        options["final_score"] = ("product" if base.test.final_score == "iou" else "iou",)
+    for key, values in options.items():
+        for v in values:
+            row = run({**best_row["settings"], key: v})
+            if row["objective"] > best_row["objective"]:
+                best_row = row
+    best = best_row
     best = max(results, key=lambda r: r["objective"])
     print(f"best on sim:val ({args.frames} frames): {best['settings']}")
     if args.json:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -49,6 +50,46 @@ def linear_of_concat(
         else:
             out = torch.addmm(out, x, w.T)
     return out
+
+
+def rows_of_concat(
+    weight: Tensor, parts: list[tuple[Tensor, Tensor | None]], bias: Tensor | None = None
+) -> Callable[[int, int], Tensor]:
+    """rows(s, e) = linear_of_concat(weight, parts, bias)[s:e], with the group-level products computed once.
+
+    For chunked inference over many points: each chunk gathers the precomputed [G, C] products of the broadcast
+    parts and accumulates its slice of the point-level parts, so a chunk's activations stay in cache.
+    """
+    group_terms, point_terms, start = [], [], 0
+    for x, ids in parts:
+        w = weight[:, start : start + x.shape[1]]
+        start += x.shape[1]
+        if ids is None:
+            point_terms.append((x, w))
+        else:
+            y = x @ w.T
+            if bias is not None:
+                y, bias = y + bias, None
+            group_terms.append((y, ids))
+    if start != weight.shape[1]:
+        raise ValueError(f"parts have {start} channels, the layer expects {weight.shape[1]}")
+    final_bias = bias
+
+    def rows(s: int, e: int) -> Tensor:
+        out = None
+        for y, ids in group_terms:
+            g = y.index_select(0, ids[s:e])
+            out = g if out is None else out + g
+        for x, w in point_terms:
+            if out is None:
+                out = x[s:e] @ w.T if final_bias is None else torch.addmm(final_bias, x[s:e], w.T)
+            else:
+                out = torch.addmm(out, x[s:e], w.T)
+        if out is not None and final_bias is not None and not point_terms:
+            out = out + final_bias
+        return out
+
+    return rows
 
 
 class LinNormAct(nn.Sequential):

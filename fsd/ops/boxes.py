@@ -16,6 +16,8 @@ from torch import Tensor
 MASK_BOX_CHUNK = 64
 #: Candidate (point, box) or (box, box) pairs processed at once.
 PAIR_CHUNK = 1 << 20
+#: Largest BEV occupancy grid (samples x cells) used to skip points far from every box; above it, no skipping.
+MAX_OCCUPANCY_CELLS = 1 << 24
 
 
 def box_corners_bev(boxes: Tensor) -> Tensor:
@@ -112,10 +114,25 @@ def points_in_boxes_pairs(
     y_span = float(pts[:, 1].max()) - y0 + 1.0
     x_cells = int((float(pts[:, 0].max()) - x0) // cell) + 1
     ix = torch.floor((pts[:, 0] - x0) / cell).to(torch.int64)  # [N]
+    # Only points in BEV cells that some box's rectangle touches can be inside a box: mark those cells in a
+    # small occupancy grid (batch, x-cell, y-cell) and sort just their points (most of a scene is far from boxes)
+    y_cells = int(y_span // cell) + 1
+    iy = torch.floor((pts[:, 1] - y0) / cell).to(torch.int64)  # [N]
+    num_samples = int(torch.maximum(point_batch.max(), box_batch.max())) + 1
+    if num_samples * x_cells * y_cells <= MAX_OCCUPANCY_CELLS:
+        occupied = _box_cells(
+            bx, hx, hy, box_batch, x0, y0, cell, x_cells, y_cells, num_samples
+        )  # [S * X * Y] bool
+        near = torch.nonzero(occupied[(point_batch * x_cells + ix) * y_cells + iy]).flatten()  # [N']
+    else:
+        near = torch.arange(num_points, device=device)
+    if near.shape[0] == 0:
+        return empty, empty.clone()
     # One float64 key: (batch, x-cell) major, y minor; y_span keeps the rows apart.
-    row = point_batch * x_cells + ix  # [N]
-    key = row.to(torch.float64) * y_span + (pts[:, 1] - y0)  # [N]
+    row = point_batch.index_select(0, near) * x_cells + ix.index_select(0, near)  # [N']
+    key = row.to(torch.float64) * y_span + (pts.index_select(0, near)[:, 1] - y0)  # [N']
     sorted_key, order = torch.sort(key)
+    order = near.index_select(0, order)  # sorted position -> point index
 
     # For each box, the x-cells its circle overlaps (clamped to the occupied range).
     ix_lo = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
@@ -169,26 +186,55 @@ def points_in_boxes_pairs(
         return empty, empty.clone()
     point_idx = torch.cat(point_parts)
     box_idx = torch.cat(box_parts)
-    perm = torch.argsort(box_idx * num_points + point_idx)
-    point_idx = point_idx.index_select(0, perm)
-    box_idx = box_idx.index_select(0, perm)
     if max_points_per_box is not None:
         per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
         if int(per_box.max()) > int(max_points_per_box):
-            # rank within each box by the hash order, keep the lowest ranks (pairs stay sorted by box, point)
-            # hash of the index within the point's own sample, so a frame keeps the same points in any batch
+            # rank within each box by the hash order and keep the lowest ranks, before the (box, point) sort,
+            # so that sort only sees the kept pairs. The hash is of the index within the point's own sample,
+            # so a frame keeps the same points in any batch.
             first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
             first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
             local = point_idx - first.index_select(0, point_batch.index_select(0, point_idx))
-            order = torch.argsort(box_idx * (1 << 32) + spread_order(local), stable=True)
+            order = torch.argsort(box_idx * (1 << 32) + spread_order(local))  # keys are unique per pair
             box_start = torch.cumsum(per_box, 0) - per_box  # [M]
             rank = torch.empty_like(order)
             rank[order] = torch.arange(order.shape[0], device=device) - box_start.index_select(
-                0, box_idx[order]
+                0, box_idx.index_select(0, order)
             )
             keep = rank < int(max_points_per_box)
             point_idx, box_idx = point_idx[keep], box_idx[keep]
+    perm = torch.argsort(box_idx * num_points + point_idx)
+    point_idx = point_idx.index_select(0, perm)
+    box_idx = box_idx.index_select(0, perm)
     return point_idx, box_idx
+
+
+def _box_cells(
+    bx: Tensor,
+    hx: Tensor,
+    hy: Tensor,
+    box_batch: Tensor,
+    x0: float,
+    y0: float,
+    cell: float,
+    x_cells: int,
+    y_cells: int,
+    num_samples: int,
+) -> Tensor:
+    """Flat occupancy [S * X * Y] bool of the BEV cells each box's axis-aligned rectangle [x +- hx, y +- hy] touches."""
+    lo_x = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp(0, x_cells - 1)  # [M]
+    hi_x = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp(0, x_cells - 1)
+    lo_y = torch.floor((bx[:, 1] - hy - y0) / cell).to(torch.int64).clamp(0, y_cells - 1)
+    hi_y = torch.floor((bx[:, 1] + hy - y0) / cell).to(torch.int64).clamp(0, y_cells - 1)
+    nx, ny = hi_x - lo_x + 1, hi_y - lo_y + 1  # [M]
+    n = nx * ny
+    box = torch.repeat_interleave(torch.arange(len(bx), device=bx.device), n)  # [T]
+    k = torch.arange(box.shape[0], device=bx.device) - (torch.cumsum(n, 0) - n).index_select(0, box)
+    cx = lo_x.index_select(0, box) + k // ny.index_select(0, box)
+    cy = lo_y.index_select(0, box) + k % ny.index_select(0, box)
+    occupied = torch.zeros((num_samples, x_cells, y_cells), dtype=torch.bool, device=bx.device)
+    occupied[box_batch.index_select(0, box), cx, cy] = True
+    return occupied.flatten()
 
 
 def spread_order(index: Tensor) -> Tensor:

@@ -75,3 +75,24 @@ def test_old_checkpoint_configs_without_norm_field_load_as_layernorm():
     del data["voxel"]["norm"], data["head"]["norm"]
     old = config_from_dict(data)
     assert old.voxel.norm == "ln" and old.head.norm == "ln"
+
+
+def test_chunked_seg_head_equals_unchunked():
+    from fsd.model.seg_vote_head import SegVoteHead
+
+    torch.manual_seed(2)
+    head = SegVoteHead(16 + 3, (12, 12), 5, norm="bn")
+    for layer in head.mlp:
+        _trained_bn(layer)
+    head.eval()
+    voxel = torch.randn(50, 16)
+    p2v = torch.randint(0, 50, (1000,))
+    offset = torch.randn(1000, 3)
+    parts = [(voxel, p2v), (offset, None)]
+    with torch.no_grad():
+        seg_c, vote_c = head.forward_parts(parts, chunk=128)  # 8 chunks, the last one partial
+    with torch.enable_grad():
+        seg_f, vote_f = head.forward_parts(parts)  # autograd on: the unchunked path
+    torch.testing.assert_close(seg_c, seg_f.detach(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(vote_c, vote_f.detach(), atol=1e-5, rtol=1e-5)
+    assert vote_c.shape == (1000, 5, 3)

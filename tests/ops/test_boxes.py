@@ -262,3 +262,19 @@ def test_av2_stored_point_counts_are_reproduced():
         assert torch.equal(torch.bincount(box_idx, minlength=len(boxes)), stored)
         checked += len(rows)
     assert checked > 100
+
+
+def test_pairs_boxes_in_fewer_samples_than_points():
+    g = torch.Generator().manual_seed(7)
+    points = torch.rand(4000, 3, generator=g) * torch.tensor([60.0, 60.0, 3.0]) - torch.tensor(
+        [30.0, 30.0, 0.0]
+    )
+    pb = torch.randint(0, 3, (4000,), generator=g)
+    boxes = _random_boxes(12, 9, spread=25.0).float()
+    boxes[:, 2] = 1.0
+    boxes[:, 5] += 1.0
+    bb = torch.zeros(12, dtype=torch.int64)  # every box in sample 0, points in samples 0-2
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    assert len(ep) > 20
+    assert torch.equal(p, ep) and torch.equal(b, eb)
