@@ -3,11 +3,12 @@
     .venv/bin/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2/model.pt --frames 60 \
         --write fsd/weights/cpu.pt
 
-Tries higher foreground score thresholds (per class, coordinate descent), then one at a time longer
-car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or sqrt(stage-1
-score x IoU)); scores each candidate by the mean of the quality-target APs (car / truck / bus 3D@0.5, pedestrian / cyclist 3D@0.25),
-prints one row per candidate, and with --write saves the checkpoint with the best settings in its config
-(weights untouched). The trained weights do not change, so this is not training on test.
+Tries higher foreground score thresholds (a uniform scale, then per class by coordinate descent), then one at
+a time longer car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or
+sqrt(stage-1 score x IoU)), then tighter latency caps (kept if within 0.5 AP). Each candidate is scored by
+the mean of the quality-target APs (car / truck / bus 3D@0.5, pedestrian / cyclist 3D@0.25); one row per
+candidate is printed, and --write saves the checkpoint with the best settings in its config (weights
+untouched). The trained weights do not change, so this is not training on test.
 """
 
 from __future__ import annotations
@@ -69,19 +70,29 @@ def main() -> None:
         results.append(row)
         return row
 
-    # 1. foreground thresholds, coordinate descent: each class in turn tries higher thresholds with the others
-    #    fixed (classes interact: every group is scored for every class, so loose pedestrian groups on a car
-    #    become car false positives)
+    # 1. foreground thresholds: the best uniform scale for all classes, then coordinate descent (each class in
+    #    turn tries the other scales with the rest fixed). Classes interact: every group is scored for every
+    #    class, so loose pedestrian groups on a car become car false positives.
     k = len(names)
-    best_row = run(
-        {"fg_thresh_scale": (1.0,) * k, "vehicle_link_scale": 1.0, "final_score": base.test.final_score}
-    )
+    scales_tried = (1.0, 1.5, 2.0)
+    best_row = None
+    for scale in scales_tried:
+        row = run(
+            {"fg_thresh_scale": (scale,) * k, "vehicle_link_scale": 1.0, "final_score": base.test.final_score}
+        )
+        if best_row is None or row["objective"] > best_row["objective"]:
+            best_row = row
     for c in range(k):
-        for scale in (1.5, 2.0):
-            scales = tuple(
-                scale if i == c else s for i, s in enumerate(best_row["settings"]["fg_thresh_scale"])
+        for scale in scales_tried:
+            current = best_row["settings"]["fg_thresh_scale"]
+            if current[c] == scale:
+                continue
+            row = run(
+                {
+                    **best_row["settings"],
+                    "fg_thresh_scale": tuple(scale if i == c else v for i, v in enumerate(current)),
+                }
             )
-            row = run({**best_row["settings"], "fg_thresh_scale": scales})
             if row["objective"] > best_row["objective"]:
                 best_row = row
     # 2. then, one at a time: longer vehicle links, the other final score
@@ -93,6 +104,34 @@ def main() -> None:
             row = run({**best_row["settings"], key: v})
             if row["objective"] > best_row["objective"]:
                 best_row = row
+    # 3. tighter latency caps (groups per frame, proposals into group correction), kept if the validation
+    #    objective stays within 0.5 AP: the 100k-point 200 m sweeps of the latency benchmark hit the caps
+    g = best_row["config"]
+    caps = {
+        "max_groups": min(150, g.grouping.max_groups),
+        "max_proposals": min(100, g.correction.max_proposals),
+    }
+    model_cfg = replace(
+        g,
+        grouping=replace(g.grouping, max_groups=caps["max_groups"]),
+        correction=replace(g.correction, max_proposals=caps["max_proposals"]),
+    )
+    model.cfg = model_cfg
+    metrics = evaluate(
+        predict_frames(Detector(model, preset, "cpu", args.checkpoint), frames, 4),
+        frames,
+        model_cfg.class_names,
+    )
+    value = objective(metrics)
+    print(f"latency caps {caps}: objective {100 * value:.1f}", flush=True)
+    if value >= best_row["objective"] - 0.005:
+        best_row = {
+            **best_row,
+            "settings": {**best_row["settings"], **caps},
+            "objective": value,
+            "config": model_cfg,
+        }
+        results.append({k: v for k, v in best_row.items()})
     best = best_row
     best = max(results, key=lambda r: r["objective"])
     print(f"best on sim:val ({args.frames} frames): {best['settings']}")

@@ -190,7 +190,7 @@ def train(
             if step % tcfg.log_every == 0 or step == tcfg.steps:
                 row = {
                     "step": step,
-                    "loss": float(loss),
+                    "loss": float(loss.detach()),
                     **terms,
                     "lr": sched.get_last_lr()[0],
                     "grad_norm": grad_norm,
