@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about 80 minutes
+# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about 2 hours
 # of training for the shipped model and about 75 for the ablation (run side by side, one torch thread each),
 # then a few minutes of tuning, evaluation and benchmarks. Run from the repository root after `make venv`.
 set -euo pipefail
@@ -10,9 +10,11 @@ mkdir -p runs docs/metrics
 # 1. The shipped model: FSD `cpu` preset on simulated data, seed 0.
 OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batch-size 2 --num-frames 2000 \
   --ckpt-every 200 --seed 0 --threads 1 --out runs/cpu_v2
+OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v2/model.pt --data sim --steps 900 --lr 5e-4 --batch-size 2 \
+  --num-frames 2000 --ckpt-every 100 --seed 1 --threads 2 --out runs/cpu_v2_ft
 
 # 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
-$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2/model.pt --frames 60 \
+$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2_ft/model.pt --frames 60 \
   --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
 
 # 3. Evaluation on the simulated test split, the inference-time no-correction ablation, real frames.

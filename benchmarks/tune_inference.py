@@ -133,7 +133,6 @@ def main() -> None:
         }
         results.append({k: v for k, v in best_row.items()})
     best = best_row
-    best = max(results, key=lambda r: r["objective"])
     print(f"best on sim:val ({args.frames} frames): {best['settings']}")
     if args.json:
         rows = [{k: v for k, v in r.items() if k != "config"} for r in results]
