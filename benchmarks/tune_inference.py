@@ -58,7 +58,13 @@ def main() -> None:
         cfg = replace(
             base,
             test=replace(base.test, final_score=settings["final_score"]),
-            grouping=replace(g, score_thresh=thr, link_dist=links),
+            grouping=replace(
+                g, score_thresh=thr, link_dist=links, max_groups=settings.get("max_groups", g.max_groups)
+            ),
+            correction=replace(
+                base.correction,
+                max_proposals=settings.get("max_proposals", base.correction.max_proposals),
+            ),
         )
         model.cfg = cfg
         preds = predict_frames(Detector(model, preset, "cpu", args.checkpoint), frames, 4)
@@ -111,27 +117,9 @@ def main() -> None:
         "max_groups": min(150, g.grouping.max_groups),
         "max_proposals": min(100, g.correction.max_proposals),
     }
-    model_cfg = replace(
-        g,
-        grouping=replace(g.grouping, max_groups=caps["max_groups"]),
-        correction=replace(g.correction, max_proposals=caps["max_proposals"]),
-    )
-    model.cfg = model_cfg
-    metrics = evaluate(
-        predict_frames(Detector(model, preset, "cpu", args.checkpoint), frames, 4),
-        frames,
-        model_cfg.class_names,
-    )
-    value = objective(metrics)
-    print(f"latency caps {caps}: objective {100 * value:.1f}", flush=True)
-    if value >= best_row["objective"] - 0.005:
-        best_row = {
-            **best_row,
-            "settings": {**best_row["settings"], **caps},
-            "objective": value,
-            "config": model_cfg,
-        }
-        results.append({k: v for k, v in best_row.items()})
+    row = run({**best_row["settings"], **caps})
+    if row["objective"] >= best_row["objective"] - 0.005:
+        best_row = row
     best = best_row
     print(f"best on sim:val ({args.frames} frames): {best['settings']}")
     if args.json:

@@ -24,32 +24,8 @@ def linear_of_concat(
         weight, bias = linear.weight, linear.bias
     else:
         weight = linear
-    blocks, start = [], 0
-    for x, _ in parts:
-        blocks.append(weight[:, start : start + x.shape[1]])  # [C_out, C_x]
-        start += x.shape[1]
-    if start != weight.shape[1]:
-        raise ValueError(f"parts have {start} channels, the layer expects {weight.shape[1]}")
-    # broadcast parts first: each is multiplied at group level (the bias joins there, a [G, C] add), then
-    # gathered; the point-level parts are accumulated into that by addmm, so no extra [N, C] pass is made
-    out = None
-    for (x, ids), w in zip(parts, blocks, strict=True):
-        if ids is None:
-            continue
-        y = x @ w.T  # [G, C_out]
-        if bias is not None:
-            y, bias = y + bias, None
-        y = y.index_select(0, ids)  # [N, C_out]
-        out = y if out is None else out + y
-    for (x, ids), w in zip(parts, blocks, strict=True):
-        if ids is not None:
-            continue
-        if out is None:
-            out = x @ w.T if bias is None else torch.addmm(bias, x, w.T)
-            bias = None
-        else:
-            out = torch.addmm(out, x, w.T)
-    return out
+    x0, ids0 = parts[0]
+    return rows_of_concat(weight, parts, bias)(0, len(x0) if ids0 is None else len(ids0))
 
 
 def rows_of_concat(
@@ -57,8 +33,9 @@ def rows_of_concat(
 ) -> Callable[[int, int], Tensor]:
     """rows(s, e) = linear_of_concat(weight, parts, bias)[s:e], with the group-level products computed once.
 
-    For chunked inference over many points: each chunk gathers the precomputed [G, C] products of the broadcast
-    parts and accumulates its slice of the point-level parts, so a chunk's activations stay in cache.
+    Broadcast parts are multiplied at group level (the bias joins there, a [G, C] add) and gathered; the
+    point-level parts are accumulated into that by addmm, so no extra [N, C] pass is made. Chunked inference
+    calls rows() per chunk, so a chunk's activations stay in cache.
     """
     group_terms, point_terms, start = [], [], 0
     for x, ids in parts:
@@ -85,8 +62,6 @@ def rows_of_concat(
                 out = x[s:e] @ w.T if final_bias is None else torch.addmm(final_bias, x[s:e], w.T)
             else:
                 out = torch.addmm(out, x[s:e], w.T)
-        if out is not None and final_bias is not None and not point_terms:
-            out = out + final_bias
         return out
 
     return rows

@@ -50,7 +50,7 @@ class SegVoteHead(nn.Module):
         """The head on the concatenation of parts (x, broadcast index or None), without building it.
 
         Without autograd, points are processed in chunks of `chunk` rows so each chunk's activations stay in
-        cache (same results; about 1.4x faster for 100k points on the 2-core box).
+        cache (same results, less memory traffic).
         """
         first = self.mlp[0]
         x0, ids0 = parts[0]

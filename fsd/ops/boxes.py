@@ -49,16 +49,16 @@ def box_corners_3d(boxes: Tensor) -> Tensor:
 
 def _inside(points: Tensor, boxes: Tensor) -> Tensor:
     """Inclusive point-in-box test of aligned rows. points: [P, 3], boxes: [P, 7] (float64); returns [P] bool."""
-    d = points - boxes[:, :3]  # [P, 3]
-    cos = torch.cos(boxes[:, 6])
-    sin = torch.sin(boxes[:, 6])
+    return _inside_offsets(
+        points - boxes[:, :3], torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6]), boxes[:, 3:6] / 2
+    )
+
+
+def _inside_offsets(d: Tensor, cos: Tensor, sin: Tensor, half: Tensor) -> Tensor:
+    """The inclusive test of offsets d [P, 3] from box centres, given each row's box cos/sin [P], half size [P, 3]."""
     local_x = d[:, 0] * cos + d[:, 1] * sin
     local_y = -d[:, 0] * sin + d[:, 1] * cos
-    return (
-        (local_x.abs() <= boxes[:, 3] / 2)
-        & (local_y.abs() <= boxes[:, 4] / 2)
-        & (d[:, 2].abs() <= boxes[:, 5] / 2)
-    )
+    return (local_x.abs() <= half[:, 0]) & (local_y.abs() <= half[:, 1]) & (d[:, 2].abs() <= half[:, 2])
 
 
 def points_in_boxes_mask(points: Tensor, boxes: Tensor) -> Tensor:
@@ -118,10 +118,13 @@ def points_in_boxes_pairs(
     # small occupancy grid (batch, x-cell, y-cell) and sort just their points (most of a scene is far from boxes)
     y_cells = int(y_span // cell) + 1
     iy = torch.floor((pts[:, 1] - y0) / cell).to(torch.int64)  # [N]
+    # For each box, the x-cells its rectangle overlaps (clamped to the occupied range).
+    ix_lo = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
+    ix_hi = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
     num_samples = int(torch.maximum(point_batch.max(), box_batch.max())) + 1
     if num_samples * x_cells * y_cells <= MAX_OCCUPANCY_CELLS:
         occupied = _box_cells(
-            bx, hx, hy, box_batch, x0, y0, cell, x_cells, y_cells, num_samples
+            bx, hy, box_batch, ix_lo, ix_hi, y0, cell, x_cells, y_cells, num_samples
         )  # [S * X * Y] bool
         near = torch.nonzero(occupied[(point_batch * x_cells + ix) * y_cells + iy]).flatten()  # [N']
     else:
@@ -134,9 +137,6 @@ def points_in_boxes_pairs(
     sorted_key, order = torch.sort(key)
     order = near.index_select(0, order)  # sorted position -> point index
 
-    # For each box, the x-cells its circle overlaps (clamped to the occupied range).
-    ix_lo = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
-    ix_hi = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
     outside_x = (bx[:, 0] + hx < x0) | (bx[:, 0] - hx - x0 >= x_cells * cell)  # [M]
     n_cells = torch.where(outside_x, 0, ix_hi - ix_lo + 1)  # [M]
     q_box = torch.repeat_interleave(torch.arange(num_boxes, device=device), n_cells)  # [Q] box per query
@@ -171,13 +171,13 @@ def points_in_boxes_pairs(
             within = torch.arange(n_pairs, device=device) - torch.repeat_interleave(seg_start, cnt)  # [P]
             cand_point = order.index_select(0, start.index_select(0, local_q) + within)  # [P]
             cand_box = q_box.index_select(0, local_q)  # [P]
-            # the inclusive test of _inside, with each box's cos/sin/half size computed once per box
-            d = pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box)  # [P, 3]
-            c, s_ = cos_b.index_select(0, cand_box), sin_b.index_select(0, cand_box)
-            h = half.index_select(0, cand_box)  # [P, 3]
-            keep = (d[:, 0] * c + d[:, 1] * s_).abs() <= h[:, 0]
-            keep &= (-d[:, 0] * s_ + d[:, 1] * c).abs() <= h[:, 1]
-            keep &= d[:, 2].abs() <= h[:, 2]
+            # the test of _inside, with each box's cos/sin/half size computed once per box
+            keep = _inside_offsets(
+                pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box),
+                cos_b.index_select(0, cand_box),
+                sin_b.index_select(0, cand_box),
+                half.index_select(0, cand_box),
+            )
             keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
             point_parts.append(cand_point[keep])
             box_parts.append(cand_box[keep])
@@ -211,20 +211,21 @@ def points_in_boxes_pairs(
 
 def _box_cells(
     bx: Tensor,
-    hx: Tensor,
     hy: Tensor,
     box_batch: Tensor,
-    x0: float,
+    lo_x: Tensor,
+    hi_x: Tensor,
     y0: float,
     cell: float,
     x_cells: int,
     y_cells: int,
     num_samples: int,
 ) -> Tensor:
-    """Flat occupancy [S * X * Y] bool of the BEV cells each box's axis-aligned rectangle [x +- hx, y +- hy] touches."""
-    lo_x = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp(0, x_cells - 1)  # [M]
-    hi_x = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp(0, x_cells - 1)
-    lo_y = torch.floor((bx[:, 1] - hy - y0) / cell).to(torch.int64).clamp(0, y_cells - 1)
+    """Flat occupancy [S * X * Y] bool of the BEV cells each box's axis-aligned rectangle touches.
+
+    lo_x / hi_x [M] are each box's clamped x-cell range; its y range is y +- hy.
+    """
+    lo_y = torch.floor((bx[:, 1] - hy - y0) / cell).to(torch.int64).clamp(0, y_cells - 1)  # [M]
     hi_y = torch.floor((bx[:, 1] + hy - y0) / cell).to(torch.int64).clamp(0, y_cells - 1)
     nx, ny = hi_x - lo_x + 1, hi_y - lo_y + 1  # [M]
     n = nx * ny
