@@ -2,11 +2,18 @@
 
 Perception wants the newest sweep, not a backlog (reference/zenoh.md §1.7: a FIFO let staleness grow to
 seconds). ``put`` never blocks beyond a short lock and reports what it displaced so the caller counts it.
-``take`` serves sensors fairly: the sensors whose waiting cloud arrived first go first.
+
+``take`` serves sensors fairly: the sensor served longest ago goes first (never-served sensors first, in
+order of arrival). Serving oldest arrival first would starve sensors when they outnumber the batch: every
+latest-wins replacement resets a cloud's arrival, so the sensors whose clouds land last in each cycle would
+never be picked. With S sensors that always have a cloud waiting and batches of B (one cloud per sensor),
+least-recently-served order is a round robin: every sensor is served at least once every ceil(S / B)
+batches.
 """
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections import deque
@@ -23,7 +30,10 @@ class LatestInbox(Generic[T]):
         if depth < 1:
             raise ValueError("depth must be >= 1")
         self.depth = depth
-        self._queues: dict[str, deque[tuple[int, T]]] = {}
+        self._queues: dict[str, deque[tuple[int, T]]] = {}  # (arrival number, item), oldest first
+        self._last_served: dict[str, int] = {}  # serve number of each sensor's last take; absent: never
+        self._arrivals = itertools.count()
+        self._serves = itertools.count()
         self._cond = threading.Condition()
         self._closed = False
 
@@ -35,7 +45,7 @@ class LatestInbox(Generic[T]):
         with self._cond:
             queue = self._queues.setdefault(sensor_id, deque())
             dropped = queue.popleft()[1] if len(queue) >= self.depth else None
-            queue.append((time.monotonic_ns(), item))
+            queue.append((next(self._arrivals), item))
             if on_put is not None:
                 on_put(dropped)
             self._cond.notify()
@@ -51,14 +61,23 @@ class LatestInbox(Generic[T]):
             return sum(len(q) for q in self._queues.values())
 
     def take(self, max_items: int, exclude: frozenset[str] | set[str] = frozenset()) -> list[tuple[str, T]]:
-        """Remove up to max_items (sensor_id, item) pairs, oldest arrival first, skipping sensors in exclude."""
+        """Remove up to max_items (sensor_id, item) pairs, skipping sensors in exclude, in the fair order.
+
+        Each pick is the sensor with a waiting item that was served longest ago (never-served sensors first,
+        ties by the arrival of their oldest waiting item); it yields that sensor's oldest item.
+        """
         out: list[tuple[str, T]] = []
         with self._cond:
             while len(out) < max_items:
-                heads = [(q[0][0], sid) for sid, q in self._queues.items() if q and sid not in exclude]
+                heads = [
+                    (self._last_served.get(sid, -1), q[0][0], sid)
+                    for sid, q in self._queues.items()
+                    if q and sid not in exclude
+                ]
                 if not heads:
                     break
-                _, sid = min(heads)
+                sid = min(heads)[2]
+                self._last_served[sid] = next(self._serves)
                 out.append((sid, self._queues[sid].popleft()[1]))
         return out
 

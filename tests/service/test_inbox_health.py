@@ -27,13 +27,36 @@ def test_depth_k_keeps_the_newest_k() -> None:
     assert [v for _, v in inbox.take(10)] == [3, 4, 5]
 
 
-def test_take_serves_oldest_arrival_first_across_sensors() -> None:
+def test_take_serves_never_served_sensors_in_arrival_order_then_least_recently_served() -> None:
     inbox: LatestInbox[str] = LatestInbox(depth=2)
     for sid, v in [("b", "b0"), ("a", "a0"), ("b", "b1"), ("c", "c0")]:
         inbox.put(sid, v)
-        time.sleep(0.001)
-    assert inbox.take(3) == [("b", "b0"), ("a", "a0"), ("b", "b1")]
-    assert inbox.take(3) == [("c", "c0")]
+    # b and a were never served (arrival order); then c (never served) goes before b (served just now).
+    assert inbox.take(3) == [("b", "b0"), ("a", "a0"), ("c", "c0")]
+    assert inbox.take(3) == [("b", "b1")]
+
+
+@pytest.mark.parametrize("num_sensors, max_batch", [(6, 4), (5, 2), (7, 3), (4, 4), (9, 1)])
+def test_overloaded_sensors_are_each_served_every_ceil_s_over_b_batches(num_sensors, max_batch) -> None:
+    """Defect 1 of issue 13: more sensors than the batch, each sending a fresh cloud every cycle.
+
+    Every replacement is a new arrival; the sensors whose clouds land last in each cycle must still be
+    served at least once every ceil(S / B) batches (oldest-arrival order served f0-f3 forever).
+    """
+    inbox: LatestInbox[int] = LatestInbox(depth=1)
+    sensors = [f"f{i}" for i in range(num_sensors)]
+    bound = -(-num_sensors // max_batch)
+    last_batch = {sid: -1 for sid in sensors}
+    for n in range(60):  # the model is slower than the input: every sensor sends a cloud per batch
+        for sid in sensors:
+            inbox.put(sid, n)
+        batch = collect_batch(inbox, max_batch, 0.0, poll_s=0.0)
+        assert len(batch) == max_batch and len({sid for sid, _ in batch}) == max_batch
+        for sid, item in batch:
+            assert item == n  # latest wins: the cloud served is the newest of its sensor
+            last_batch[sid] = n
+        for sid in sensors:
+            assert n - last_batch[sid] < bound, (n, sid, last_batch)
 
 
 def test_collect_batch_fills_up_to_max_batch_within_max_wait() -> None:
