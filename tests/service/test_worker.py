@@ -286,10 +286,13 @@ def test_run_reports_startup_errors_and_exits_2(args: list[str], needle: str) ->
     assert needle in res.stderr and "Traceback" not in res.stderr
 
 
-def test_cli_publish_and_echo_show_detections_flowing(worker) -> None:
+def test_cli_publish_and_echo_show_detections_flowing(worker, session_to) -> None:
+    """publish -> worker -> echo through the CLIs. Latest-wins may drop a frame under load (issue 13,
+    defect 6), so this checks what holds in every schedule: echo prints a strictly increasing subsequence of
+    the published seqs with real content, and the worker's counters account for all three clouds."""
     base = [sys.executable, "-m", "service.cli"]
     echo = subprocess.Popen(
-        [*base, "echo", "--connect", worker.endpoint, "--count", "3", "--duration", "60", "--no-health"],
+        [*base, "echo", "--connect", worker.endpoint, "--count", "3", "--duration", "30", "--no-health"],
         cwd=ROOT, env=clean_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -301,13 +304,28 @@ def test_cli_publish_and_echo_show_detections_flowing(worker) -> None:
         )  # fmt: skip
         assert pub.returncode == 0, pub.stderr
         assert "sent {'cli': 3}" in pub.stderr
-        stdout, stderr = echo.communicate(timeout=60)
+        stdout, stderr = echo.communicate(timeout=90)
     finally:
         if echo.poll() is None:
             echo.kill()
     assert echo.returncode == 0, stderr
     rows = [line.split() for line in stdout.splitlines() if line.startswith("cli ")]
-    assert [int(r[1]) for r in rows] == [0, 1, 2], stdout
+    seqs = [int(r[1]) for r in rows]
+    assert seqs and all(a < b for a, b in zip(seqs, seqs[1:], strict=False)), stdout
+    assert set(seqs) <= {0, 1, 2} and 2 in seqs, stdout  # the newest cloud is never dropped
+    for r in rows:  # sensor seq boxes age_ms infer_ms batch classes...
+        boxes, infer_ms, batch = int(r[2]), float(r[4]), int(r[5])
+        assert boxes >= 0 and infer_ms > 0 and batch >= 1, r
+    session = session_to(worker.endpoint)
+    deadline = time.monotonic() + 30
+    while True:
+        (h,) = query_health(session, worker.worker_id, 2.0)
+        (s,) = [s for s in h.sensors if s.sensor_id == "cli"]
+        if (s.received == 3 and s.queue_depth == 0 and s.in_flight == 0) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert (s.received, s.rejected, s.not_owned, s.queue_depth, s.in_flight) == (3, 0, 0, 0, 0), s
+    assert s.received == s.processed + s.dropped and s.processed >= len(seqs) and s.last_seq == 2, s
 
 
 def test_demo_runs_end_to_end_and_exits_zero(checkpoint) -> None:
