@@ -1,6 +1,8 @@
 """Pydantic v2 wire models of the FSD service (a leaf: imports nothing from the project)."""
 
 from schemas.messages import (
+    MAX_STAMP_NS,
+    SENSOR_ID_PATTERN,
     WIRE_MODELS,
     BoxV1,
     DetectionsV1,
@@ -18,6 +20,8 @@ from schemas.messages import (
 )
 
 __all__ = [
+    "MAX_STAMP_NS",
+    "SENSOR_ID_PATTERN",
     "WIRE_MODELS",
     "BoxV1",
     "DetectionsV1",

@@ -15,6 +15,12 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: Characters of a sensor id: one zenoh key chunk without wildcards or separators (no '/', '*', '$', '?').
+SENSOR_ID_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+
+#: Largest stamp_ns: int64 nanoseconds since the epoch (the year 2262), what ROS 2 and most clocks can hold.
+MAX_STAMP_NS = 2**63 - 1
+
 #: Lifecycle of a worker (DESIGN.md house rule 10).
 WorkerState = Literal["starting", "ready", "draining", "stopped"]
 
@@ -26,7 +32,8 @@ DiagnosticLevel = Literal["ok", "warn", "error"]
 
 #: Why a message was rejected. ``decode``: not a msgpack map; ``schema``: a field is missing, mistyped or
 #: unknown; ``limit``: a size limit was exceeded; ``dtype``: unsupported dtype; ``nonfinite``: NaN or Inf
-#: under the reject policy; ``sensor``: too many sensors; ``inference``: the model raised on this cloud.
+#: under the reject policy; ``sensor``: the payload's sensor_id is not the key's sensor (the key is the
+#: authority), or too many sensors; ``inference``: the model raised on this cloud.
 ErrorCode = Literal["decode", "schema", "limit", "dtype", "nonfinite", "sensor", "inference"]
 
 
@@ -39,21 +46,32 @@ class _Wire(BaseModel):
 class PointCloudV1(_Wire):
     """One LiDAR sweep on ``lidar/<sensor_id>/points``: a small header plus raw little-endian float32 points.
 
+    Encoded as one msgpack map of these fields (at most 64 entries, no extension types); ``points`` must be
+    a msgpack ``bin`` (a ``str`` is rejected). ``sensor_id`` must equal the key's sensor chunk.
     ``points`` holds ``num_points`` rows of ``len(fields)`` float32 values each, row-major, little-endian:
-    exactly ``num_points * len(fields) * 4`` bytes. Columns are named by ``fields``; the detector reads
+    exactly ``num_points * len(fields) * 4`` bytes; big-endian bytes are not detected (they decode to wrong
+    values, caught only when they happen to be NaN or Inf). Columns are named by ``fields``; the detector reads
     ``x, y, z`` (metres, in the sensor frame ``frame_id``) and ``intensity`` (any scale; the worker's
     per-sensor ``intensity_scale`` maps it to [0, 1]); extra columns are carried but ignored.
     """
 
     schema_version: Literal[1] = Field(1, description="Version of this message layout; always 1.")
     sensor_id: str = Field(
-        min_length=1, max_length=128, description="Stable id of the sensor, e.g. 'front' (no '/')."
+        min_length=1,
+        max_length=128,
+        pattern=SENSOR_ID_PATTERN,
+        description="Stable id of the sensor, e.g. 'front': letters, digits, '_', '.', '-'; equal to the "
+        "sensor chunk of the key the cloud is published on.",
     )
     frame_id: str = Field(
-        max_length=128, description="Coordinate frame of the points, e.g. 'velodyne' or 'lidar_top'."
+        min_length=1,
+        max_length=128,
+        description="Coordinate frame of the points, e.g. 'velodyne' or 'lidar_top'; not empty.",
     )
     stamp_ns: int = Field(
-        ge=0, description="Acquisition time of the sweep, nanoseconds since the Unix epoch (UTC)."
+        ge=0,
+        le=MAX_STAMP_NS,
+        description="Acquisition time of the sweep, nanoseconds since the Unix epoch (UTC), < 2**63.",
     )
     seq: int = Field(ge=0, description="Sequence number of the sweep from this sensor, counting from 0.")
     fields: tuple[str, ...] = Field(
@@ -165,6 +183,11 @@ class SensorStatsV1(_Wire):
     )
     queue_depth: int = Field(ge=0, description="Clouds waiting in the sensor's inbox now.")
     in_flight: int = Field(ge=0, description="Clouds taken from the inbox whose detections are not out yet.")
+    unconfigured: bool = Field(
+        False,
+        description="True when no per-sensor entry (--sensors / FSD_SENSORS) matches this sensor: its clouds "
+        "are taken as already canonical (ground at z = 0, intensity in [0, 1]) and boxes may be wrong.",
+    )
     last_seq: int | None = Field(None, description="seq of the last processed cloud, None before the first.")
     last_stamp_ns: int | None = Field(
         None, description="stamp_ns of the last processed cloud, ns since epoch, None before the first."

@@ -5,6 +5,10 @@ value is a msgpack ``bin`` of ``num_points * len(fields) * 4`` bytes. Decoding u
 no ext types, bounded sizes), checks every limit before pydantic sees the message, and views the points
 with ``np.frombuffer`` (no copy of the unpacked bytes). Every refusal is a ``CloudRejected`` that names the
 field and the limit, and converts into an ``ErrorV1``.
+
+Booleans are refused where integers are expected (``True`` is an ``int`` in Python), and the key is the
+authority on the sensor: a payload whose ``sensor_id`` differs from the key's sensor is refused, so one
+sensor's publisher cannot speak for another.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from schemas import ErrorCode, ErrorV1, PointCloudV1
 NonFinitePolicy = Literal["reject", "drop"]
 
 _HEADER_LIMIT = 64 * 1024  # strings / arrays / maps in the header are tiny; bounds a hostile payload
+_MAX_MAP_ENTRIES = 64  # the header has 9 fields; a bigger map is hostile
+_INT_FIELDS = ("schema_version", "stamp_ns", "seq", "num_points")  # where a msgpack bool must be refused
 
 
 @dataclass(frozen=True)
@@ -48,7 +54,10 @@ class CloudRejected(ValueError):
     def to_error(
         self, key: str, worker_id: str, sensor_id: str | None = None, stamp_ns: int | None = None
     ) -> ErrorV1:
-        """The ErrorV1 a worker publishes for this rejection of a message that arrived on key."""
+        """The ErrorV1 a worker publishes for this rejection of a message that arrived on key.
+
+        Raises pydantic's ValidationError if a value does not fit ErrorV1 (callers keep a last resort).
+        """
         return ErrorV1(
             worker_id=worker_id,
             stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
@@ -125,8 +134,13 @@ def _first_error_field(err: ValidationError) -> tuple[str | None, str]:
     return loc, first["msg"]
 
 
-def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> DecodedCloud:
-    """Validate and decode one msgpack PointCloudV1 payload; raises CloudRejected naming field and limit."""
+def decode_cloud(
+    payload: bytes, limits: CodecLimits = CodecLimits(), sensor_id: str | None = None
+) -> DecodedCloud:
+    """Validate and decode one msgpack PointCloudV1 payload; raises CloudRejected naming field and limit.
+
+    sensor_id (the sensor of the key the payload arrived on), when given, must equal the payload's.
+    """
     if len(payload) > limits.max_bytes:
         raise CloudRejected(
             "limit", f"payload is {len(payload)} bytes", field="points", limit=f"bytes <= {limits.max_bytes}"
@@ -142,7 +156,7 @@ def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> Decoded
             max_bin_len=limits.max_bytes,
             max_str_len=_HEADER_LIMIT,
             max_array_len=_HEADER_LIMIT,
-            max_map_len=64,
+            max_map_len=_MAX_MAP_ENTRIES,
             max_ext_len=0,
         )
     except CloudRejected:
@@ -154,13 +168,17 @@ def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> Decoded
     for key, value in raw.items():
         if isinstance(value, msgpack.Timestamp):
             raise CloudRejected("decode", "msgpack timestamp extension is not allowed", field=str(key))
-    seq = raw.get("seq") if isinstance(raw.get("seq"), int) else None
+    seq = raw.get("seq")
+    seq = seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
     def reject(code: ErrorCode, reason: str, field: str | None, limit: str | None = None) -> CloudRejected:
         err = CloudRejected(code, reason, field=field, limit=limit)
         err.seq = seq
         return err
 
+    for name in _INT_FIELDS:
+        if isinstance(raw.get(name), bool):
+            raise reject("schema", f"{raw[name]} is a boolean, an integer is expected", name, "integer")
     dtype = raw.get("dtype", "float32")
     if dtype != "float32":
         raise reject("dtype", f"dtype {dtype!r} is not supported", "dtype", "dtype == 'float32'")
@@ -173,6 +191,13 @@ def decode_cloud(payload: bytes, limits: CodecLimits = CodecLimits()) -> Decoded
         field, text = _first_error_field(exc)
         raise reject("schema", text, field) from None
 
+    if sensor_id is not None and msg.sensor_id != sensor_id:
+        raise reject(
+            "sensor",
+            f"payload sensor_id {msg.sensor_id!r} is not the key's sensor {sensor_id!r}",
+            "sensor_id",
+            f"sensor_id == {sensor_id!r} (the key is the authority)",
+        )
     fields = msg.fields
     if len(set(fields)) != len(fields):
         raise reject("schema", f"duplicate column names in {list(fields)}", "fields", "unique names")

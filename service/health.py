@@ -119,8 +119,11 @@ class Monitor:
         counters.key = key
         return counters
 
-    def rejected(self, sensor_id: str, key: str, error: ErrorV1, in_flight: bool = False) -> None:
-        """A message was refused: on arrival (counted as received now) or by the model (it was in flight)."""
+    def rejected(self, sensor_id: str, key: str, error: ErrorV1 | None, in_flight: bool = False) -> None:
+        """A message was refused: on arrival (counted as received now) or by the model (it was in flight).
+
+        error is None only when not even a minimal ErrorV1 could be built (the last resort of the worker).
+        """
         with self._lock:
             counters = self._get(sensor_id, key)
             counters.rejected += 1
@@ -128,7 +131,8 @@ class Monitor:
                 counters.in_flight -= 1
             else:
                 counters.received += 1
-            self.last_error = error
+            if error is not None:
+                self.last_error = error
 
     def not_owned(self, sensor_id: str, key: str) -> None:
         """A message arrived for a sensor another worker owns; it was skipped before decoding."""

@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from typing import TextIO
 
 import zenoh
 
@@ -60,8 +61,12 @@ class _Result:
 class Worker:
     """One detection worker on one zenoh session; ``start`` then ``stop``, or ``run`` for the whole life."""
 
-    def __init__(self, settings: WorkerSettings, predictor: Predictor | None = None):
+    def __init__(
+        self, settings: WorkerSettings, predictor: Predictor | None = None, log: TextIO | None = None
+    ):
         self.settings = settings
+        self._log = sys.stderr if log is None else log
+        self._logged: set[str] = set()
         self.monitor = Monitor(
             settings.worker_id,
             settings.warn_processing_ms,
@@ -207,10 +212,22 @@ class Worker:
 
     # ----------------------------------------------------------------------------- zenoh callbacks (edge)
     def _on_cloud(self, sample: zenoh.Sample) -> None:
-        """Subscriber callback: decode, validate, enqueue. Never blocks, never calls zenoh."""
+        """Subscriber callback: decode, validate, enqueue. Never blocks, never calls zenoh.
+
+        Every message ends in exactly one of processed / dropped / rejected / not_owned: when handling it
+        raises (a bug, or an ErrorV1 that cannot be built from the message's values) nothing has been counted
+        yet, and the last resort counts it as rejected with a minimal ErrorV1.
+        """
         key = str(sample.key_expr)
-        t0 = time.monotonic_ns()
         sensor_id = sensor_from_key(self.settings.input_key, key)
+        try:
+            self._handle_cloud(sample, key, sensor_id)
+        except Exception as exc:
+            self._reject_last_resort(key, sensor_id, exc)
+
+    def _handle_cloud(self, sample: zenoh.Sample, key: str, sensor_id: str) -> None:
+        """The counters move only as the last step of each path (so the last resort never counts twice)."""
+        t0 = time.monotonic_ns()
         if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
             self._reject_unknown(key, sensor_id)
             return
@@ -218,12 +235,60 @@ class Worker:
             self.monitor.not_owned(sensor_id, key)
             return
         try:
-            cloud = decode_cloud(sample.payload.to_bytes(), self._limits)
+            cloud = decode_cloud(sample.payload.to_bytes(), self._limits, sensor_id)
         except CloudRejected as exc:
-            self._reject(key, sensor_id, exc.to_error(key, self.settings.worker_id, sensor_id))
+            try:
+                err = exc.to_error(key, self.settings.worker_id, sensor_id)
+            except Exception as build_exc:  # e.g. a header value that does not fit ErrorV1
+                self._reject_last_resort(key, sensor_id, build_exc, exc)
+                return
+            self._reject(key, sensor_id, err)
             return
         inbound = _Inbound(key, cloud, t0, (time.monotonic_ns() - t0) / 1e6)
         self._inbox.put(sensor_id, inbound, lambda d: self.monitor.queued(sensor_id, key, d is not None))
+
+    def _reject_last_resort(
+        self, key: str, sensor_id: str, exc: Exception, rejection: CloudRejected | None = None
+    ) -> None:
+        """Count a message whose handling failed as rejected, with the most ErrorV1 that can still be built.
+
+        exc is what failed; rejection, when known, is the refusal whose ErrorV1 could not be built.
+        """
+        if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
+            self.monitor.errors_not_published += 1  # never counted: the sensor limit keeps memory bounded
+            return
+        what = f"{type(exc).__name__}: {exc}"[:500]
+        err: ErrorV1 | None = None
+        try:
+            err = ErrorV1(
+                worker_id=self.settings.worker_id,
+                stamp_ns=time.time_ns(),
+                key=key,
+                sensor_id=sensor_id,
+                code="schema" if rejection is None else rejection.code,
+                field=None if rejection is None else rejection.field,
+                limit=None if rejection is None else rejection.limit,
+                reason=("message refused" if rejection is None else str(rejection.reason)[:500])
+                + f"; the detailed error could not be built ({what})",
+            )
+        except Exception:  # even the minimal error failed: count it, publish nothing
+            self.monitor.errors_not_published += 1
+        self.monitor.rejected(sensor_id, key, err)
+        if err is not None:
+            self._queue_error(err)
+        self._log_once(
+            "last-resort", f"fsd-service: a message on {key!r} was refused by the last resort: {what}"
+        )
+
+    def _log_once(self, tag: str, line: str) -> None:
+        """Print line to the worker's log the first time tag is seen (a flood must not flood the log)."""
+        if tag in self._logged:
+            return
+        self._logged.add(tag)
+        try:
+            print(line, file=self._log, flush=True)
+        except Exception:  # a closed or broken log never takes the worker down
+            pass
 
     def _reject_unknown(self, key: str, sensor_id: str) -> None:
         err = ErrorV1(
@@ -239,8 +304,8 @@ class Worker:
         self._queue_error(err)
 
     def _reject(self, key: str, sensor_id: str, err: ErrorV1, in_flight: bool = False) -> None:
-        self.monitor.rejected(sensor_id, key, err, in_flight=in_flight)
         self._queue_error(err)
+        self.monitor.rejected(sensor_id, key, err, in_flight=in_flight)  # last: see _handle_cloud
 
     def _queue_error(self, err: ErrorV1) -> None:
         with self._errors_lock:

@@ -33,6 +33,12 @@ def _rejection(payload: bytes, limits: CodecLimits = CodecLimits()) -> CloudReje
     return info.value
 
 
+def _rejection_for(payload: bytes, sensor_id: str) -> CloudRejected:
+    with pytest.raises(CloudRejected) as info:
+        decode_cloud(payload, CodecLimits(), sensor_id)
+    return info.value
+
+
 def test_round_trip_is_exact_and_zero_copy() -> None:
     pts = np.random.default_rng(0).normal(size=(1000, 4)).astype(np.float32)
     dec = decode_cloud(encode_cloud(pts, "front", "velodyne", 42, 3))
@@ -84,6 +90,17 @@ def test_wire_bytes_are_little_endian_float32_row_major() -> None:
         (_header(colour="red"), "schema", "colour"),
         ({k: v for k, v in _header().items() if k != "stamp_ns"}, "schema", "stamp_ns"),
         (_header(points="not bytes"), "schema", "points"),
+        # issue 13: booleans are not integers, ids follow the key-chunk rules, stamps fit in int64
+        (_header(seq=True), "schema", "seq"),
+        (_header(seq=False), "schema", "seq"),
+        (_header(stamp_ns=True), "schema", "stamp_ns"),
+        (_header(num_points=True), "schema", "num_points"),
+        (_header(schema_version=True), "schema", "schema_version"),
+        (_header(sensor_id="a/b"), "schema", "sensor_id"),
+        (_header(sensor_id="a*"), "schema", "sensor_id"),
+        (_header(stamp_ns=2**64 - 1), "schema", "stamp_ns"),
+        (_header(stamp_ns=2**63), "schema", "stamp_ns"),
+        (_header(frame_id=""), "schema", "frame_id"),
     ],
 )
 def test_malformed_headers_name_the_field(header: dict, code: str, field: str) -> None:
@@ -91,6 +108,26 @@ def test_malformed_headers_name_the_field(header: dict, code: str, field: str) -
     assert (err.code, err.field) == (code, field), str(err)
     out = err.to_error("lidar/front/points", "w1", "front")
     assert out.code == code and out.field == field and out.key == "lidar/front/points" and out.reason
+
+
+def test_boolean_seq_is_not_echoed_into_the_error() -> None:
+    err = _rejection(msgpack.packb(_header(seq=True), use_bin_type=True))
+    assert err.seq is None
+    assert err.to_error("lidar/front/points", "w1", "front").seq is None  # builds (True broke ErrorV1)
+
+
+def test_the_key_is_the_authority_on_the_sensor() -> None:
+    payload = msgpack.packb(_header(sensor_id="good"), use_bin_type=True)
+    err = _rejection_for(payload, "fuzz")
+    assert (err.code, err.field) == ("sensor", "sensor_id")
+    assert "'fuzz'" in err.limit and "'good'" in err.reason and err.seq == 7
+    assert decode_cloud(payload, CodecLimits(), "good").msg.sensor_id == "good"
+    assert decode_cloud(payload).msg.sensor_id == "good"  # no key given: no check
+
+
+def test_largest_int64_stamp_is_accepted() -> None:
+    dec = decode_cloud(msgpack.packb(_header(stamp_ns=2**63 - 1), use_bin_type=True))
+    assert dec.msg.stamp_ns == 2**63 - 1
 
 
 def test_wrong_length_names_the_expected_length() -> None:

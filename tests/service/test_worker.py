@@ -169,6 +169,9 @@ def test_malformed_messages_each_produce_an_error_and_serving_goes_on(worker, se
         (msgpack.packb({**header, "dtype": "float64"}), "dtype", "dtype"),
         (encode_cloud(nan, "bad", "f", 1, 2), "nonfinite", "points"),
         (msgpack.packb({**header, "seq": "three"}), "schema", "seq"),
+        (msgpack.packb({**header, "seq": True}), "schema", "seq"),  # issue 13: a bool is not an int
+        (encode_cloud(clouds[0], "good", "f", 1, 3), "sensor", "sensor_id"),  # speaks for another sensor
+        (msgpack.packb({**header, "sensor_id": "bad/x"}), "schema", "sensor_id"),
     ]
     pub.put(good)
     assert len(out.collect(DetectionsV1, 1)) == 1
@@ -181,9 +184,11 @@ def test_malformed_messages_each_produce_an_error_and_serving_goes_on(worker, se
     pub.put(encode_cloud(clouds[2], "bad", "f", 1, 9))
     (after,) = out.collect(DetectionsV1, 1)
     assert after.seq == 9
-    h = settle(session, worker.worker_id, 7)
+    n = len(malformed) + 2
+    h = settle(session, worker.worker_id, n)
     (s,) = [s for s in h.sensors if s.sensor_id == "bad"]
-    assert (s.received, s.processed, s.rejected, s.dropped) == (7, 2, 5, 0)
+    assert (s.received, s.processed, s.rejected, s.dropped) == (n, 2, len(malformed), 0)
+    assert "good" not in {s.sensor_id for s in h.sensors}
     assert h.last_error is not None
 
 
