@@ -163,7 +163,11 @@ class WorkerSettings(ZenohSettings):
         pattern=r"^[A-Za-z0-9_.\-]+$",
         description="Id of this worker in health keys; no '/', '*', '$' or '?'.",
     )
-    input_key: str = Field("lidar/*/points", description="Key expression the clouds arrive on.")
+    input_key: str = Field(
+        "lidar/*/points",
+        description="Key expression the clouds arrive on; exactly one chunk holds a wildcard ('*' or 'x$*'): "
+        "the sensor id, which must equal each payload's sensor_id.",
+    )
     detections_key: str = Field("fsd/detections", description="Where DetectionsV1 are published.")
     latency_key: str = Field("fsd/latency", description="Where LatencyV1 are published.")
     health_key: str = Field("fsd/health", description="Where HealthV1 is published; queryable at <key>/<id>.")
@@ -209,6 +213,24 @@ class WorkerSettings(ZenohSettings):
     @classmethod
     def _sensor_list(cls, value: Any) -> Any:
         return _split_list(value)
+
+    @field_validator("input_key")
+    @classmethod
+    def _input_key(cls, value: str) -> str:
+        import zenoh
+
+        try:
+            zenoh.KeyExpr(value)
+        except zenoh.ZError as exc:
+            raise ValueError(f"input_key {value!r} is not a zenoh key expression: {exc}") from None
+        chunks = value.split("/")
+        wild = [c for c in chunks if "*" in c]
+        if "**" in chunks or len(wild) != 1:
+            raise ValueError(
+                f"input_key {value!r} must have exactly one wildcard chunk (and no '**'): it names the sensor, "
+                "e.g. 'lidar/*/points' or 'lidar/hd$*/points'"
+            )
+        return value
 
     @field_validator("membership_key")
     @classmethod

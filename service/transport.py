@@ -65,13 +65,15 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
 
 
 def sensor_from_key(pattern: str, key: str) -> str:
-    """Sensor id of a cloud key: the chunks that fill pattern's ``*`` wildcards, else the whole key.
+    """Sensor id of a cloud key: the chunks that fill pattern's wildcard chunks (``*``, ``front$*``), else the key.
 
-    ``sensor_from_key("lidar/*/points", "lidar/front/points") == "front"``.
+    ``sensor_from_key("lidar/*/points", "lidar/front/points") == "front"``;
+    ``sensor_from_key("lidar/hd$*/points", "lidar/hd_roof/points") == "hd_roof"``. Several wildcard chunks
+    are joined with '/' (the worker's settings refuse such input keys: a payload sensor_id has no '/').
     """
     pat, chunks = pattern.split("/"), key.split("/")
     if len(pat) == len(chunks) and "**" not in pat:
-        picked = [c for p, c in zip(pat, chunks, strict=True) if p == "*"]
+        picked = [c for p, c in zip(pat, chunks, strict=True) if "*" in p]
         if picked:
             return "/".join(picked)
     return key

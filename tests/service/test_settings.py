@@ -140,7 +140,15 @@ def test_sensor_from_key() -> None:
     assert sensor_from_key("lidar/*/points", "lidar/front/points") == "front"
     assert sensor_from_key("car/*/lidar/*/points", "car/a/lidar/b/points") == "a/b"
     assert sensor_from_key("lidar/**", "lidar/x/y") == "lidar/x/y"
+    assert sensor_from_key("lidar/hd$*/points", "lidar/hd_roof/points") == "hd_roof"
     assert zenoh.KeyExpr("lidar/*/points").intersects(zenoh.KeyExpr("lidar/front/points"))
+
+
+@pytest.mark.parametrize("key", ["lidar/**", "car/*/lidar/*/points", "lidar/front/points", "lidar/front*/x"])
+def test_input_key_must_name_the_sensor_in_one_wildcard_chunk(key: str) -> None:
+    with pytest.raises(StartupError, match="input_key"):
+        load_worker_settings(input_key=key)
+    assert load_worker_settings(input_key="lidar/hd$*/points").input_key == "lidar/hd$*/points"
 
 
 def test_zenoh_config_env_var_is_honoured(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
