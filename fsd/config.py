@@ -47,6 +47,14 @@ class HeadConfig:
     norm: Literal["ln", "bn"] = "bn"  # BatchNorm as the official VoteSegHead (folded into the linear at test)
     focal_gamma: float = 3.0  # official seg focal loss: gamma 3, alpha 0.8 (weights the rare foreground up)
     focal_alpha: float = 0.8
+    # "focal": K sigmoid scores (the official Waymo recipe; a point may score high for several classes);
+    # "softmax": one label per point over background + K classes (the official AV2 recipe; valid because
+    # boxes never overlap), cross entropy with a low background weight
+    seg_loss: Literal["focal", "softmax"] = "focal"
+    bg_weight: float = 0.1  # softmax only: class weight of background (official AV2: 0.1)
+    # "sqrt": L1 on sign(d)sqrt|d| codes (official); "metric": L1 in metres divided by the object's size scale
+    # (half its BEV diagonal, at least 0.5 m), so a truck's 2 m error counts like a car's 1 m error
+    vote_loss: Literal["sqrt", "metric"] = "sqrt"
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,8 @@ class GroupingConfig:
     buffer: float = 0.3  # threshold buffer after warm-up, decays linearly to 0
     buffer_steps: int = 8000
     max_fg_per_class: int = 8000  # cap of foreground points per class per frame (latency guard)
-    max_groups: int = 500  # cap of groups per frame, by group size
+    max_groups: int = 500  # cap of groups per frame
+    cap_by: Literal["size", "score"] = "size"  # which groups the cap keeps: largest, or best mean fg score
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,9 @@ class SIRConfig:
     gate: Literal["concat", "multiplicative"] = "concat"  # paper: concat offset; official: relMLP gate
     head_hidden: int = 512
     xyz_norm: tuple[float, float, float] = (20.0, 20.0, 4.0)
+    # full heading: the box head also predicts a direction vector that picks yaw or yaw + pi of the axis
+    # regressed from sin/cos of twice the yaw (loss softplus(-v . heading): no bin boundary)
+    direction: bool = False
 
 
 @dataclass(frozen=True)
@@ -89,6 +101,13 @@ class CorrectionConfig:
     pos_iou: tuple[float, ...] = (0.5, 0.5, 0.5, 0.35, 0.35)  # proposal positive if 3D IoU >= this
     max_proposals: int = 300  # per frame, after stage-1 NMS at test
     train_proposals: int = 256  # per frame in training, by stage-1 score (jittered ground truth is added)
+    # "topk": the top train_proposals stage-1 boxes by score; "nms": the test-time path (NMS, then the cap),
+    # so stage 2 trains on the proposals it will see. Jittered ground truth is added in both.
+    train_mode: Literal["topk", "nms"] = "topk"
+    gt_jitter_copies: int = 1  # jittered copies of each ground-truth box added to the training proposals
+    jitter_scaled: bool = (
+        False  # centre jitter as a fraction of the box size (0.1 l, 0.1 w, 0.05 h), else 0.2 m
+    )
 
 
 @dataclass(frozen=True)
@@ -98,6 +117,7 @@ class TestConfig:
     score_thresh: float = 0.1
     nms_iou: float = 0.25
     max_det: int = 300
+    ego_radius: float = 0.0  # boxes whose centre lies within this BEV distance of the sensor are dropped, m
     final_score: Literal["iou", "product"] = "iou"  # paper: IoU-branch score; product: sqrt(s1 * iou)
 
 
@@ -111,6 +131,7 @@ class LossWeights:
     reg: float = 1.0
     res: float = 1.0
     iou: float = 1.0
+    dir: float = 0.2  # direction loss of the full heading (when SIRConfig.direction)
 
 
 @dataclass(frozen=True)
@@ -142,8 +163,10 @@ PAPER = FSDConfig()
 CPU = FSDConfig(
     voxel=VoxelConfig(voxel_size=(0.4, 0.4, 6.0), vfe_channels=(32, 64)),
     encoder=EncoderConfig(d_model=64, num_heads=4, num_blocks=2, ffn_dim=128, grouping="flat", flat_group=64),
-    head=HeadConfig(hidden=(64, 64)),
+    head=HeadConfig(hidden=(64, 64), seg_loss="softmax", vote_loss="metric"),
     grouping=GroupingConfig(
+        score_thresh=(0.5, 0.5, 0.5, 0.4, 0.4),  # softmax probabilities (re-tuned on validation)
+        cap_by="score",  # by size, the cap dropped every group of some cars and pedestrians
         # coarser vote cells and links than the paper's for ped/cyclist/large vehicles: 0.4 m pillars vote less
         # precisely (a first run's pedestrian votes spread ~0.15 m, so 5 cm cells rarely held 2 votes)
         cluster_cell=(0.3, 0.5, 0.5, 0.1, 0.2),
@@ -153,10 +176,21 @@ CPU = FSDConfig(
         warmup_steps=300,
         buffer_steps=600,
     ),
-    sir=SIRConfig(width=64, head_hidden=128),
+    sir=SIRConfig(width=64, head_hidden=128, direction=True),
     correction=CorrectionConfig(
-        width=64, num_layers=6, head_hidden=128, max_proposals=150, train_proposals=48, max_points_per_box=64
+        width=64,
+        num_layers=6,
+        head_hidden=128,
+        max_proposals=150,
+        train_proposals=64,
+        max_points_per_box=64,
+        pos_iou=(0.45, 0.35, 0.35, 0.35, 0.35),  # official car/ped/cyc; looser for large vehicles
+        train_mode="nms",
+        gt_jitter_copies=2,
+        jitter_scaled=True,
     ),
+    test=TestConfig(ego_radius=2.5),
+    loss=LossWeights(sem=3.0, res=2.0),  # official AV2 softmax seg weight 3, stage-2 residual weight 2
 )
 
 TINY = FSDConfig(

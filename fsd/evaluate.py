@@ -16,6 +16,9 @@ Definitions (all per class, over all frames):
 - Length breakdown: class-agnostic vehicle AP (the union of VEHICLE_CLASSES, labels ignored among vehicles)
   at 3D IoU 0.5. For the bin [a, b), vehicle GT with length outside the bin are ignored, and unmatched
   detections whose predicted length is outside the bin are ignored.
+- Heading (``heading``): per class, each ground truth with points is matched to the highest-scoring
+  same-class detection whose BEV centre lies within 1 m; the full-angle heading error |wrap(yaw_d - yaw_g)|
+  in [0, pi] of the matches gives the share under 30 degrees and the share flipped by more than 150 degrees.
 Classes without GT get AP ``None`` (JSON-safe for NaN).
 """
 
@@ -39,6 +42,9 @@ AV2_MAX_DETS_PER_CATEGORY = 100
 AV2_RECALL_SAMPLES = 101
 LENGTH_BINS: tuple[tuple[float, float], ...] = ((0.0, 4.0), (4.0, 8.0), (8.0, 12.0), (12.0, math.inf))
 BREAKDOWN_IOU = 0.5
+HEADING_MATCH_M = 1.0
+HEADING_OK_RAD = math.radians(30.0)
+HEADING_FLIP_RAD = math.radians(150.0)
 
 
 @dataclass(frozen=True)
@@ -198,6 +204,34 @@ def _av2_center_ap(
     return float(np.mean([av2_ap(tps[order, k], num_gt) for k in range(len(thresholds))]))
 
 
+def heading_errors(data: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Full-angle heading errors [T] in [0, pi] of ground truth matched to detections.
+
+    data: per frame (det_boxes [D, 7], det_scores [D], gt_boxes [G, 7]) of one class. Each GT takes the
+    highest-scoring detection whose BEV centre is within HEADING_MATCH_M (a detection may serve several GT).
+    """
+    errors = []
+    for d_boxes, d_scores, g_boxes in data:
+        if len(d_boxes) == 0 or len(g_boxes) == 0:
+            continue
+        dist = np.linalg.norm(g_boxes[:, None, :2] - d_boxes[None, :, :2], axis=2)  # [G, D]
+        ranked = np.where(dist < HEADING_MATCH_M, d_scores[None, :], -np.inf)  # [G, D]
+        best = ranked.argmax(axis=1)  # [G]
+        hit = np.isfinite(ranked[np.arange(len(g_boxes)), best])
+        diff = d_boxes[best[hit], 6] - g_boxes[hit, 6]
+        errors.append(np.abs(np.remainder(diff + np.pi, 2 * np.pi) - np.pi))
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def _heading_summary(errors: np.ndarray) -> dict:
+    n = len(errors)
+    return {
+        "matched": n,
+        "within_30deg": float((errors < HEADING_OK_RAD).mean()) if n else None,
+        "flipped_150deg": float((errors > HEADING_FLIP_RAD).mean()) if n else None,
+    }
+
+
 def _none_if_nan(value: float) -> float | None:
     return None if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
 
@@ -243,6 +277,7 @@ def evaluate(
     for c, name in enumerate(class_names):
         iou_data = []
         center_data = []
+        heading_data = []
         num_gt = 0
         for (d_boxes, d_scores, d_labels), (g_boxes, g_labels, g_points) in zip(preds, gts, strict=True):
             d_sel = d_labels == c
@@ -260,6 +295,8 @@ def evaluate(
             center_data.append(
                 (d_boxes[d_sel], d_scores[d_sel], g_boxes[g_labels == c], g_points[g_labels == c])
             )
+            g_seen = (g_labels == c) & (g_points > 0)
+            heading_data.append((d_boxes[d_sel], d_scores[d_sel], g_boxes[g_seen]))
         ap3d = _iou_ap(iou_data, "3d", IOU_THRESHOLDS)
         apbev = _iou_ap(iou_data, "bev", IOU_THRESHOLDS)
         classes[name] = {
@@ -267,6 +304,7 @@ def evaluate(
             "ap_bev": {_key(t): _none_if_nan(apbev[t]) for t in IOU_THRESHOLDS},
             "ap_center": _none_if_nan(_av2_center_ap(center_data)),
             "num_gt": num_gt,
+            "heading": _heading_summary(heading_errors(heading_data)),
         }
 
     vehicle_ids = np.array([i for i, n in enumerate(class_names) if n in VEHICLE_CLASSES], np.int64)
@@ -295,7 +333,8 @@ def _fmt(value: float | None) -> str:
 def format_table(result: dict) -> str:
     """Markdown tables (AP in %) of an ``evaluate`` result: one row per class, then the length breakdown."""
     thr = [_key(t) for t in IOU_THRESHOLDS]
-    header = ["class", "num_gt"] + [f"3D@{t}" for t in thr] + [f"BEV@{t}" for t in thr] + ["center (AV2)"]
+    header = ["class", "num_gt"] + [f"3D@{t}" for t in thr] + [f"BEV@{t}" for t in thr]
+    header += ["center (AV2)", "heading <30deg", "flipped >150deg"]
     lines = [
         f"Evaluated frames: {result['num_frames']}",
         "",
@@ -306,6 +345,8 @@ def format_table(result: dict) -> str:
         row = [name, str(entry["num_gt"])]
         row += [_fmt(entry["ap_3d"][t]) for t in thr] + [_fmt(entry["ap_bev"][t]) for t in thr]
         row.append(_fmt(entry["ap_center"]))
+        heading = entry.get("heading") or {}
+        row += [_fmt(heading.get("within_30deg")), _fmt(heading.get("flipped_150deg"))]
         lines.append("| " + " | ".join(row) + " |")
     bins = list(result["length_breakdown"])
     lines += [

@@ -216,3 +216,19 @@ def test_center_ap_matches_av2():
         values.append(theirs)
         assert mine == pytest.approx(theirs, abs=0.01), (av2_name, mine, theirs)
     assert len(set(values)) == len(values) and 0 < min(values) and max(values) < 1  # a non-trivial check
+
+
+def test_heading_errors_full_angle_and_one_metre_match():
+    from fsd.evaluate import heading_errors
+
+    gt = np.array([[0.0, 0, 0, 4, 2, 1.5, 0.1], [10.0, 0, 0, 4, 2, 1.5, 3.0], [30.0, 0, 0, 4, 2, 1.5, 0.0]])
+    det = np.array(
+        [
+            [0.3, 0, 0, 4, 2, 1.5, 0.1 + math.pi],  # flipped, lower score
+            [0.2, 0.1, 0, 4, 2, 1.5, 0.2],  # right way, best score: the one matched
+            [10.5, 0, 0, 4, 2, 1.5, -3.0],  # wraps around: error 2pi - 6 = 0.283
+            [31.5, 0, 0, 4, 2, 1.5, 0.0],  # 1.5 m away: no match
+        ]
+    )
+    err = heading_errors([(det, np.array([0.5, 0.9, 0.8, 0.9]), gt)])
+    np.testing.assert_allclose(np.sort(err), [0.1, 2 * math.pi - 6.0], atol=1e-9)

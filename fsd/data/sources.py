@@ -15,7 +15,7 @@ class SimTrainSource:
     The ground-truth database for copy-paste sampling is built from the first `db_frames` frames.
     """
 
-    def __init__(self, num_frames: int, sim_cfg=None, augment: bool = True, db_frames: int = 50) -> None:
+    def __init__(self, num_frames: int, sim_cfg=None, augment: bool = True, db_frames: int = 200) -> None:
         from fsd.data.augment import AugmentConfig, GTDatabase
         from fsd.sim import SimConfig, SimDataset
 

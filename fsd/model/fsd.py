@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from fsd.config import FSDConfig
 from fsd.losses import iou_soft_label, sigmoid_focal_loss, soft_bce_with_logits, zero_loss
-from fsd.model.box_head import BoxHead, decode_box, encode_box
+from fsd.model.box_head import BoxHead, decode_box, direction_loss, encode_box
 from fsd.model.group_correction import GroupCorrection, decode_residual, encode_residual
 from fsd.model.grouping import group_points, rank_within
 from fsd.model.layers import LinNormAct
@@ -64,20 +64,24 @@ class FSD(nn.Module):
         self.encoder = SparseWindowEncoder(self.vfe.out_channels, cfg.encoder)
         point_ch = self.encoder.out_channels + 3  # voxel feature ++ offset to voxel centre
         raw_ch = cfg.in_channels  # xyz (normalised) + extra channels
+        direction = cfg.sir.direction
         if cfg.variant == "plain":
-            self.voxel_head = BoxHead(self.encoder.out_channels, cfg.sir.head_hidden, k)
+            self.voxel_head = BoxHead(self.encoder.out_channels, cfg.sir.head_hidden, k, direction)
             return
-        self.seg_head = SegVoteHead(point_ch, cfg.head.hidden, k, norm=cfg.head.norm)
-        stage1_feat_ch = point_ch + k + 3  # point features, class logits, the group's class vote
+        self.seg_head = SegVoteHead(
+            point_ch, cfg.head.hidden, k, norm=cfg.head.norm, seg_loss=cfg.head.seg_loss
+        )
+        seg_ch = self.seg_head.seg_channels
+        stage1_feat_ch = point_ch + seg_ch + 3  # point features, segmentation logits, the group's class vote
         if cfg.variant == "agg":
             self.agg = LinNormAct(raw_ch + stage1_feat_ch + 3, cfg.sir.width)
             group_ch = 2 * cfg.sir.width
         else:
             self.sir = SIR(raw_ch, stage1_feat_ch, 3, cfg.sir.width, cfg.sir.num_layers, cfg.sir.gate)
             group_ch = self.sir.out_channels
-        self.box_head = BoxHead(group_ch, cfg.sir.head_hidden, k)
+        self.box_head = BoxHead(group_ch, cfg.sir.head_hidden, k, direction)
         if cfg.variant == "full":
-            self.correction = GroupCorrection(raw_ch, point_ch + k, cfg.correction, cfg.sir.gate)
+            self.correction = GroupCorrection(raw_ch, point_ch + seg_ch, cfg.correction, cfg.sir.gate)
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: PointBatch, targets: Targets | None = None) -> FSDOutput:
@@ -120,13 +124,14 @@ class FSD(nn.Module):
 
         seg_logits, vote_codes = self.seg_head.forward_parts(
             [(voxel_feats, p2v), (offset, None)]
-        )  # [N, K], [N, K, 3]
+        )  # [N, S], [N, K, 3]
         offsets = decode_vote(vote_codes)  # [N, K, 3]
+        class_scores = self.seg_head.class_scores(seg_logits.detach())  # [N, K]
         timer.mark("heads")
         if targets is not None:
             losses.update(self._seg_losses(seg_logits, vote_codes, xyz, point_box, targets))
         step = targets.step if (targets is not None and self.training) else None
-        groups = group_points(xyz, batch_idx, seg_logits, offsets, cfg.grouping, step)
+        groups = group_points(xyz, batch_idx, class_scores, offsets, cfg.grouping, step)
         stats.update(fg_points=float(len(groups.point_idx)), groups=float(groups.num_groups))
         timer.mark("grouping")
 
@@ -185,20 +190,34 @@ class FSD(nn.Module):
         self, seg_logits: Tensor, vote_codes: Tensor, xyz: Tensor, point_box: Tensor, targets: Targets
     ) -> dict[str, Tensor]:
         k = self.cfg.num_classes
+        head = self.cfg.head
         fg = point_box >= 0  # [N]
         labels = torch.where(fg, targets.labels[point_box.clamp_min(0)], torch.full_like(point_box, k))
-        onehot = F.one_hot(labels, k + 1)[:, :k].to(seg_logits.dtype)  # [N, K]
         num_fg = max(1.0, float(fg.sum()))
-        sem = sigmoid_focal_loss(seg_logits, onehot, self.cfg.head.focal_alpha, self.cfg.head.focal_gamma)
+        if head.seg_loss == "softmax":
+            # cross entropy over K classes + background (last), background weighted down; mean over weights
+            weights = torch.ones(k + 1, device=seg_logits.device)
+            weights[k] = head.bg_weight
+            ce = F.cross_entropy(seg_logits, labels, reduction="none")  # [N]
+            point_w = weights[labels]  # [N]
+            sem = (ce * point_w).sum() / point_w.sum().clamp_min(1e-6)
+        else:
+            onehot = F.one_hot(labels, k + 1)[:, :k].to(seg_logits.dtype)  # [N, K]
+            sem = sigmoid_focal_loss(seg_logits, onehot, head.focal_alpha, head.focal_gamma) / num_fg
         w = self.cfg.loss
         if bool(fg.any()):
             fg_idx = torch.nonzero(fg).flatten()
-            target = encode_vote(targets.boxes[point_box[fg_idx], :3] - xyz[fg_idx])  # [P, 3]
+            box = targets.boxes[point_box[fg_idx]]  # [P, 7]
+            offset = box[:, :3] - xyz[fg_idx]  # [P, 3] metres
             pred = vote_codes[fg_idx, labels[fg_idx]]  # [P, 3]  the ground-truth class's channel only
-            vote = F.l1_loss(pred, target, reduction="sum") / num_fg
+            if head.vote_loss == "metric":
+                scale = (0.5 * torch.sqrt(box[:, 3] ** 2 + box[:, 4] ** 2)).clamp_min(0.5)  # [P]
+                vote = ((decode_vote(pred) - offset).abs().sum(dim=1) / scale).sum() / num_fg
+            else:
+                vote = F.l1_loss(pred, encode_vote(offset), reduction="sum") / num_fg
         else:
             vote = zero_loss(vote_codes)
-        return {"loss_sem": w.sem * sem / num_fg, "loss_vote": w.vote * vote}
+        return {"loss_sem": w.sem * sem, "loss_vote": w.vote * vote}
 
     def _group_losses(
         self, cls_logits: Tensor, reg: Tensor, groups, targets: Targets, group_feats: Tensor
@@ -206,7 +225,7 @@ class FSD(nn.Module):
         """L_cls and L_reg: a group is positive if its centre lies inside a ground-truth box."""
         if groups.num_groups == 0:
             z = zero_loss(cls_logits, reg, group_feats)
-            return {"loss_cls": z, "loss_reg": z}
+            return {"loss_cls": z, "loss_reg": z, **({"loss_dir": z} if reg.shape[1] >= 10 else {})}
         box = first_containing_box(groups.group_center, groups.group_batch, targets)  # [G]
         return self._box_losses(cls_logits, reg, groups.group_center, box, targets)
 
@@ -220,13 +239,20 @@ class FSD(nn.Module):
         onehot = F.one_hot(labels, k + 1)[:, :k].to(cls_logits.dtype)
         num_pos = max(1.0, float(pos.sum()))
         cls = sigmoid_focal_loss(cls_logits, onehot, 0.25, 2.0) / num_pos
+        out = {"loss_cls": self.cfg.loss.cls * cls}
         if bool(pos.any()):
-            target = encode_box(targets.boxes[box[pos]], base[pos])  # [R+, 8]
+            gt = targets.boxes[box[pos]]  # [R+, 7]
+            target = encode_box(gt, base[pos])  # [R+, 8]
             weights = torch.tensor(REG_WEIGHTS, device=reg.device)
-            reg_loss = ((reg[pos] - target).abs() * weights).sum() / num_pos
+            reg_loss = ((reg[pos, :8] - target).abs() * weights).sum() / num_pos
+            if reg.shape[1] >= 10:
+                out["loss_dir"] = self.cfg.loss.dir * direction_loss(reg[pos], gt[:, 6]) / num_pos
         else:
             reg_loss = zero_loss(reg)
-        return {"loss_cls": self.cfg.loss.cls * cls, "loss_reg": self.cfg.loss.reg * reg_loss}
+            if reg.shape[1] >= 10:
+                out["loss_dir"] = zero_loss(reg)
+        out["loss_reg"] = self.cfg.loss.reg * reg_loss
+        return out
 
     def _correction_losses(
         self, res: Tensor, iou_logits: Tensor, nonempty: Tensor, rois: BoxPredictions, targets: Targets
@@ -272,8 +298,13 @@ class FSD(nn.Module):
         return BoxPredictions(boxes[keep].detach(), scores[keep].detach(), labels[keep], voxel_batch[keep])
 
     def _select_proposals(self, stage1: BoxPredictions, targets: Targets | None) -> BoxPredictions:
-        """Proposals for group correction: training uses all groups (+ jittered ground truth), test NMS."""
-        cap = self.cfg.correction.max_proposals
+        """Proposals for group correction.
+
+        Test: stage-1 boxes above the score threshold, NMS, at most max_proposals per sample. Training: the
+        top train_proposals stage-1 boxes (train_mode "topk") or the test path capped at train_proposals
+        ("nms": stage 2 learns on the proposals it will see), plus jittered copies of every ground truth.
+        """
+        cc = self.cfg.correction
         boxes, scores, labels, batch = (
             stage1.boxes.detach(),
             stage1.scores.detach(),
@@ -281,20 +312,32 @@ class FSD(nn.Module):
             stage1.batch,
         )
         if targets is not None and self.training:
-            keep = rank_within(batch, scores) < self.cfg.correction.train_proposals
-            gt = targets.boxes
-            noise = torch.randn(len(gt), 7, device=gt.device) * torch.tensor(
-                [0.2, 0.2, 0.1, 0.05, 0.05, 0.05, 0.1], device=gt.device
-            )
-            jittered = torch.cat(
-                [gt[:, :3] + noise[:, :3], gt[:, 3:6] * torch.exp(noise[:, 3:6]), gt[:, 6:] + noise[:, 6:]], 1
-            )
+            if cc.train_mode == "nms":
+                pred = self._nms_proposals(boxes, scores, labels, batch, cc.train_proposals)
+            else:
+                keep = rank_within(batch, scores) < cc.train_proposals
+                pred = BoxPredictions(boxes[keep], scores[keep], labels[keep], batch[keep])
+            gt = targets.boxes.repeat(cc.gt_jitter_copies, 1)  # [M*c, 7]
+            dev = gt.device
+            noise = torch.randn(len(gt), 7, device=dev)
+            if cc.jitter_scaled:
+                centre = noise[:, :3] * gt[:, 3:6] * torch.tensor([0.1, 0.1, 0.05], device=dev)
+            else:
+                centre = noise[:, :3] * 0.2 * torch.tensor([1.0, 1.0, 0.5], device=dev)
+            size = gt[:, 3:6] * torch.exp(noise[:, 3:6] * 0.05)
+            jittered = torch.cat([gt[:, :3] + centre, size, gt[:, 6:] + noise[:, 6:] * 0.1], 1)
             return BoxPredictions(
-                torch.cat([boxes[keep], jittered]),
-                torch.cat([scores[keep], torch.ones(len(gt), device=gt.device)]),
-                torch.cat([labels[keep], targets.labels]),
-                torch.cat([batch[keep], targets.box_batch]),
+                torch.cat([pred.boxes, jittered]),
+                torch.cat([pred.scores, torch.ones(len(gt), device=dev)]),
+                torch.cat([pred.labels, targets.labels.repeat(cc.gt_jitter_copies)]),
+                torch.cat([pred.batch, targets.box_batch.repeat(cc.gt_jitter_copies)]),
             )
+        return self._nms_proposals(boxes, scores, labels, batch, cc.max_proposals)
+
+    def _nms_proposals(
+        self, boxes: Tensor, scores: Tensor, labels: Tensor, batch: Tensor, cap: int
+    ) -> BoxPredictions:
+        """Stage-1 boxes above the score threshold, per-sample per-class NMS, at most cap per sample."""
         keep = scores > self.cfg.test.score_thresh
         boxes, scores, labels, batch = boxes[keep], scores[keep], labels[keep], batch[keep]
         kept = batched_nms_bev(boxes, scores, batch * self.cfg.num_classes + labels, self.cfg.test.nms_iou)
@@ -305,6 +348,9 @@ class FSD(nn.Module):
         """Per-sample, per-class rotated BEV NMS, then at most max_det boxes per sample."""
         t = self.cfg.test
         keep = preds.scores > (t.score_thresh if rank_scores is None else -1.0)
+        if t.ego_radius > 0:
+            # no object can sit on the sensor: boxes there are the vehicle's own returns
+            keep &= preds.boxes[:, 0] ** 2 + preds.boxes[:, 1] ** 2 >= t.ego_radius**2
         boxes, scores, labels, batch = (
             preds.boxes[keep],
             preds.scores[keep],

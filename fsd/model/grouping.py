@@ -86,18 +86,22 @@ def group_class_points(
 def group_points(
     xyz: Tensor,
     batch_idx: Tensor,
-    seg_logits: Tensor,
+    scores: Tensor,
     offsets: Tensor,
     cfg: GroupingConfig,
     step: int | None,
 ) -> Groups:
-    """Class-aware groups from points xyz [N, 3], seg_logits [N, K], decoded offsets [N, K, 3]."""
+    """Class-aware groups from points xyz [N, 3], class scores [N, K] (probabilities), offsets [N, K, 3].
+
+    When a frame has more than `max_groups` groups, the largest ones (cap_by "size") or those with the highest
+    mean foreground score (cap_by "score") are kept.
+    """
     device = xyz.device
-    scores = seg_logits.detach().sigmoid()  # [N, K]
+    scores = scores.detach()
     offsets = offsets.detach()
-    idx_parts, comp_parts, cls_parts, voted_parts = [], [], [], []
+    idx_parts, comp_parts, cls_parts, voted_parts, score_parts = [], [], [], [], []
     comp_offset = 0
-    for c in range(seg_logits.shape[1]):
+    for c in range(scores.shape[1]):
         fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step)  # [P_c]
         if len(fg) == 0:
             continue
@@ -107,6 +111,7 @@ def group_points(
         )
         idx_parts.append(fg[keep])
         voted_parts.append(voted[keep])
+        score_parts.append(scores[fg[keep], c])
         comp_parts.append(comp + comp_offset)
         cls_parts.append(torch.full((num_comp,), c, dtype=torch.long, device=device))
         comp_offset += num_comp
@@ -119,8 +124,11 @@ def group_points(
     num_groups = comp_offset
     group_batch = torch.zeros(num_groups, dtype=torch.long, device=device)
     group_batch[point_to_group] = batch_idx[point_idx]
-    size = segment_count(point_to_group, num_groups)  # [G]
-    keep_group = rank_within(group_batch, size.float()) < cfg.max_groups  # [G]
+    if cfg.cap_by == "score":
+        rank_by = segment_mean(torch.cat(score_parts)[:, None], point_to_group, num_groups)[:, 0]  # [G]
+    else:
+        rank_by = segment_count(point_to_group, num_groups).float()  # [G]
+    keep_group = rank_within(group_batch, rank_by) < cfg.max_groups  # [G]
     if not bool(keep_group.all()):
         new_id = torch.cumsum(keep_group.long(), 0) - 1  # [G]
         keep_point = keep_group[point_to_group]

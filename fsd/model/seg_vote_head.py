@@ -1,13 +1,15 @@
 """Point segmentation and centre voting head (FSD Sec. 3.2).
 
 Point features are the voxel feature of each point's voxel concatenated with the point's offset to the
-voxel centre. The head predicts per-class logits and, per class, a 3-D offset to the box's gravity
-centre in sign(d)*sqrt(|d|) encoding (decoded as v*|v|).
+voxel centre. The head predicts segmentation logits and, per class, a 3-D offset to the box's gravity
+centre in sign(d)*sqrt(|d|) encoding (decoded as v*|v|). Segmentation is either K sigmoid logits (focal
+loss, the official Waymo recipe) or K + 1 softmax logits, background last (the official AV2 recipe).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -26,18 +28,31 @@ def decode_vote(code: Tensor) -> Tensor:
 
 
 class SegVoteHead(nn.Module):
-    """MLP -> seg_logits [N, K] and vote codes [N, K, 3]."""
+    """MLP -> seg_logits [N, S] (S = K sigmoid, or K + 1 softmax) and vote codes [N, K, 3]."""
 
     def __init__(
-        self, in_channels: int, hidden: tuple[int, ...], num_classes: int, norm: Norm = "ln"
+        self,
+        in_channels: int,
+        hidden: tuple[int, ...],
+        num_classes: int,
+        norm: Norm = "ln",
+        seg_loss: Literal["focal", "softmax"] = "focal",
     ) -> None:
         super().__init__()
         self.num_classes = num_classes
+        self.softmax = seg_loss == "softmax"
+        self.seg_channels = num_classes + 1 if self.softmax else num_classes
         self.mlp = mlp(in_channels, hidden, norm=norm)
-        self.seg = nn.Linear(self.mlp.out_channels, num_classes)
+        self.seg = nn.Linear(self.mlp.out_channels, self.seg_channels)
         self.vote = nn.Linear(self.mlp.out_channels, 3 * num_classes)
         nn.init.normal_(self.seg.weight, std=0.01)
-        nn.init.constant_(self.seg.bias, -math.log((1 - 0.01) / 0.01))  # foreground prior 0.01
+        prior = -math.log((1 - 0.01) / 0.01)  # foreground prior 0.01
+        if self.softmax:
+            nn.init.zeros_(self.seg.bias)
+            with torch.no_grad():
+                self.seg.bias[-1] = -prior + math.log(num_classes)  # p(background) about 0.99
+        else:
+            nn.init.constant_(self.seg.bias, prior)
         nn.init.normal_(self.vote.weight, std=0.01)
         nn.init.zeros_(self.vote.bias)
 
@@ -63,7 +78,7 @@ class SegVoteHead(nn.Module):
         weight, bias, folded = first.fused()
         rows = rows_of_concat(weight, parts, bias)
         k = self.num_classes
-        seg = x0.new_empty(n, k)
+        seg = x0.new_empty(n, self.seg_channels)
         vote = x0.new_empty(n, 3 * k)
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
@@ -74,7 +89,13 @@ class SegVoteHead(nn.Module):
             torch.addmm(self.vote.bias, h, self.vote.weight.T, out=vote[s:e])
         return seg, vote.view(-1, k, 3)
 
+    def class_scores(self, seg_logits: Tensor) -> Tensor:
+        """Per-class foreground probabilities [N, K] from seg_logits [N, S] (sigmoid, or softmax minus bg)."""
+        if self.softmax:
+            return seg_logits.softmax(dim=1)[:, : self.num_classes]  # [N, K]
+        return seg_logits.sigmoid()  # [N, K]
+
     def _heads(self, h: Tensor) -> tuple[Tensor, Tensor]:
-        seg_logits = self.seg(h)  # [N, K]
+        seg_logits = self.seg(h)  # [N, S]
         vote_codes = self.vote(h).view(-1, self.num_classes, 3)  # [N, K, 3]
         return seg_logits, vote_codes

@@ -65,3 +65,37 @@ def test_proposal_geometry_faces_and_margin():
     assert geom[0, 9] == 0
     outside = torch.tensor([[1.0, 4.2, 1.0]])
     assert proposal_geometry(outside, box, 0.5)[0, 9] == 1
+
+
+def _with_direction(reg: torch.Tensor, yaw: torch.Tensor, gain: float = 1.0) -> torch.Tensor:
+    """A stage-1 regression [G, 10]: the modulo-pi code plus a direction vector along yaw."""
+    return torch.cat([reg, gain * torch.stack([torch.cos(yaw), torch.sin(yaw)], dim=1)], dim=1)
+
+
+def test_direction_channels_recover_the_full_heading():
+    boxes = _random_boxes(200, 3)
+    base = boxes[:, :3]
+    reg = _with_direction(encode_box(boxes, base), boxes[:, 6])
+    back = decode_box(reg, base)
+    err = torch.remainder(back[:, 6] - boxes[:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert err.abs().max() < 1e-6
+    assert bool(((back[:, 6] >= -math.pi) & (back[:, 6] < math.pi)).all())
+    # the opposite direction vector flips every box by pi, and nothing else
+    flipped = decode_box(_with_direction(encode_box(boxes, base), boxes[:, 6] + math.pi), base)
+    torch.testing.assert_close(flipped[:, :6], back[:, :6])
+    assert bool((fold_yaw(flipped[:, 6] - back[:, 6]).abs() < 1e-6).all())
+    assert bool(((flipped[:, 6] - back[:, 6]).abs() > 3.0).all())
+
+
+def test_direction_loss_has_no_bin_boundary():
+    from fsd.model.box_head import direction_loss
+
+    yaw = torch.linspace(-math.pi, math.pi, 101, dtype=torch.float64)[:-1]
+    reg = torch.zeros(100, 10, dtype=torch.float64)
+    aligned = _with_direction(reg[:, :8], yaw, gain=5.0)
+    opposite = _with_direction(reg[:, :8], yaw + math.pi, gain=5.0)
+    per_box_aligned = torch.stack([direction_loss(aligned[i : i + 1], yaw[i : i + 1]) for i in range(100)])
+    per_box_opposite = torch.stack([direction_loss(opposite[i : i + 1], yaw[i : i + 1]) for i in range(100)])
+    # the same small loss for every heading, including the +-pi/2 axis boundary, and large when reversed
+    torch.testing.assert_close(per_box_aligned, per_box_aligned[:1].expand(100))
+    assert float(per_box_aligned.max()) < 0.01 < 4.9 < float(per_box_opposite.min())

@@ -24,3 +24,30 @@ def test_cap_keeps_each_samples_top_scores():
     alone = foreground_mask(scores[batch == 1], batch[batch == 1], 0, cfg, step=None)
     offset = int(torch.nonzero(batch == 1)[0])
     assert torch.equal(alone + offset, got[batch[got] == 1])
+
+
+def test_group_cap_keeps_the_best_scored_groups_not_the_largest():
+    from fsd.model.grouping import group_points
+
+    # one class; a large low-score cluster at x=0 and a small high-score cluster at x=10, one sample
+    big = torch.zeros(40, 3)
+    big[:, 0] = torch.linspace(-0.1, 0.1, 40)
+    small = torch.zeros(6, 3)
+    small[:, 0] = 10 + torch.linspace(-0.05, 0.05, 6)
+    xyz = torch.cat([big, small])
+    scores = torch.zeros(46, 5)
+    scores[:40, 0] = 0.5
+    scores[40:, 0] = 0.9
+    offsets = torch.zeros(46, 5, 3)
+    cfg = replace(GroupingConfig(), score_thresh=(0.3,) * 5, max_groups=1, cap_by="score")
+    groups = group_points(xyz, torch.zeros(46, dtype=torch.long), scores, offsets, cfg, step=None)
+    assert groups.num_groups == 1
+    assert torch.equal(torch.sort(groups.point_idx).values, torch.arange(40, 46))
+    by_size = group_points(
+        xyz, torch.zeros(46, dtype=torch.long), scores, offsets, replace(cfg, cap_by="size"), None
+    )
+    assert torch.equal(torch.sort(by_size.point_idx).values, torch.arange(40))
+    uncapped = group_points(
+        xyz, torch.zeros(46, dtype=torch.long), scores, offsets, replace(cfg, max_groups=5), None
+    )
+    assert uncapped.num_groups == 2
