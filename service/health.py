@@ -174,6 +174,16 @@ class Monitor:
                 self._sensors[sid].queued -= 1
                 self._sensors[sid].dropped += 1
 
+    def abandon_in_flight(self) -> int:
+        """The drain timed out: clouds still in the model are given up, counted as dropped; returns how many."""
+        with self._lock:
+            total = 0
+            for counters in self._sensors.values():
+                counters.dropped += counters.in_flight
+                total += counters.in_flight
+                counters.in_flight = 0
+            return total
+
     def batch_done(self, processing_ms: float) -> None:
         """Feed the diagnostic with the model time of one batch, ms."""
         with self._lock:

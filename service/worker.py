@@ -16,6 +16,7 @@ Threads (DESIGN.md house rule 9: zenoh is an edge):
 
 from __future__ import annotations
 
+import os
 import queue
 import signal
 import sys
@@ -82,6 +83,10 @@ class Worker:
         self._errors_lock = threading.Lock()
         self._transforms: dict[str, SensorTransform] = {}
         self._draining = threading.Event()
+        # Held while a batch's results are published; once _abandoned is set (the drain timed out and its
+        # in-flight clouds were counted as dropped) the predictor thread publishes nothing more.
+        self._publish_lock = threading.Lock()
+        self._abandoned = False
         self._ready = threading.Event()
         self._startup_error: BaseException | None = None
         self._session: zenoh.Session | None = None
@@ -156,8 +161,13 @@ class Worker:
     def health_query_key(self) -> str:
         return f"{self.settings.health_key}/{self.settings.worker_id}"
 
-    def stop(self, timeout_s: float | None = None) -> bool:
-        """Stop intake, drain in-flight work, publish 'stopped', close; returns whether the drain finished."""
+    def stop(self, timeout_s: float | None = None, force: threading.Event | None = None) -> bool:
+        """Stop intake, drain in-flight work, publish 'stopped', close; returns whether the drain finished.
+
+        The drain waits up to timeout_s (default drain_timeout_s), or until force is set. A batch still in
+        the model then is given up: its clouds count as dropped and its results, should the model return,
+        are never published. The session is closed in every case.
+        """
         timeout_s = self.settings.drain_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         self.monitor.set_state("draining")
@@ -169,16 +179,25 @@ class Worker:
         self._draining.set()
         self._inbox.close()
         predictor = self._threads[1]
-        predictor.join(max(0.0, deadline - time.monotonic()))
+        while predictor.is_alive() and time.monotonic() < deadline and not (force and force.is_set()):
+            predictor.join(min(0.1, max(0.0, deadline - time.monotonic())))
         drained = not predictor.is_alive()
+        if not drained:
+            with self._publish_lock:  # waits for at most one put of a batch being published now
+                self._abandoned = True
+                self.monitor.abandon_in_flight()
         # Clouds still queued (drain timed out, or a callback finished after intake stopped) count as dropped.
         self.monitor.discarded([sid for sid, _ in self._inbox.clear()])
         self._outbox.put(("stop", None))
-        self._threads[0].join(max(1.0, deadline - time.monotonic()))
+        self._threads[0].join(max(1.0, deadline - time.monotonic()) if drained else 1.0)
         self.monitor.set_state("stopped")
         self._publish_health()
         self._close()
         return drained
+
+    def threads_alive(self) -> bool:
+        """Whether a worker thread still runs (after a drain timeout: the model is still busy)."""
+        return any(thread.is_alive() for thread in self._threads)
 
     def _abort(self) -> None:
         self._draining.set()
@@ -368,27 +387,32 @@ class Worker:
             results = self._predictor.predict(clouds, transforms)
         except Exception as exc:  # the worker keeps serving; each cloud of the batch gets an ErrorV1
             self.monitor.batch_failed(f"{type(exc).__name__}: {exc}")
-            for sid, item in batch:
-                err = CloudRejected(
-                    "inference", f"the model raised {type(exc).__name__}: {exc}", field="points"
-                )
-                err.seq = item.cloud.msg.seq
-                self._reject(
-                    item.key, sid, err.to_error(item.key, self.settings.worker_id, sid), in_flight=True
-                )
+            with self._publish_lock:
+                if not self._abandoned:
+                    self._reject_batch(batch, exc)
             return
         infer_ms = (time.monotonic_ns() - started_ns) / 1e6
         self.monitor.batch_done(infer_ms)
         model = self.monitor.model
-        for (sid, item), det in zip(batch, results, strict=True):
-            timing = FrameTimingV1(
-                decode_ms=item.decode_ms,
-                queue_ms=max(0.0, (started_ns - item.received_ns) / 1e6),
-                batch_size=len(batch),
-                infer_ms=infer_ms,
-            )
-            msg = detections_message(det, item.cloud.msg, self.settings.worker_id, model, timing)
-            self._publish_detections(_Result(sid, item, msg))  # on this thread: no extra hand-off
+        with self._publish_lock:
+            if self._abandoned:  # the drain timed out meanwhile: these clouds were counted as dropped
+                return
+            for (sid, item), det in zip(batch, results, strict=True):
+                timing = FrameTimingV1(
+                    decode_ms=item.decode_ms,
+                    queue_ms=max(0.0, (started_ns - item.received_ns) / 1e6),
+                    batch_size=len(batch),
+                    infer_ms=infer_ms,
+                )
+                msg = detections_message(det, item.cloud.msg, self.settings.worker_id, model, timing)
+                self._publish_detections(_Result(sid, item, msg))  # on this thread: no extra hand-off
+
+    def _reject_batch(self, batch: list[tuple[str, _Inbound]], exc: Exception) -> None:
+        """Every cloud of a batch the model raised on gets an ErrorV1 (counted rejected, no longer in flight)."""
+        for sid, item in batch:
+            err = CloudRejected("inference", f"the model raised {type(exc).__name__}: {exc}", field="points")
+            err.seq = item.cloud.msg.seq
+            self._reject(item.key, sid, err.to_error(item.key, self.settings.worker_id, sid), in_flight=True)
 
     # --------------------------------------------------------------------------------------- outbox thread
     def _outbox_loop(self) -> None:
@@ -458,26 +482,36 @@ def _sharding_line(ownership: Ownership) -> str:
 def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log=sys.stderr) -> int:
     """The whole life of ``fsd-service run``: start, serve until SIGTERM/SIGINT, drain, exit code.
 
-    Returns 0 after a clean drain, 1 when the drain timed out. A second signal exits at once (code 130).
+    Exit codes: 0 after a clean drain; 1 when the drain timed out (the clouds still in the model are counted
+    as dropped); 130 when a second signal cut the drain short. In every case intake stops, "stopped" is
+    published and the zenoh session is closed first. A third signal exits at once (130, nothing closed).
     Raises StartupError when the worker cannot start.
+
+    When the model is still busy after the drain (codes 1 and 130) the process ends with ``os._exit``: letting
+    the interpreter tear down while a thread is inside torch aborts (``terminate called without an active
+    exception``, exit -6 / 134).
     """
     stop = threading.Event()
+    force = threading.Event()
 
     def on_signal(signum: int, _frame) -> None:
-        if stop.is_set():
+        name = signal.Signals(signum).name
+        if not stop.is_set():
+            stop.set()
+        elif not force.is_set():
+            force.set()
             print(
-                f"fsd-service: second signal ({signal.Signals(signum).name}), exiting now",
+                f"fsd-service: second signal ({name}), exiting now (closing the session)",
                 file=log,
                 flush=True,
             )
-            import os
-
+        else:
+            print(f"fsd-service: third signal ({name}), exiting immediately", file=log, flush=True)
             os._exit(130)
-        stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        worker = Worker(settings, predictor)
+        worker = Worker(settings, predictor, log=log)
         print(
             f"fsd-service: worker {settings.worker_id} starting (model {settings.checkpoint!r})",
             file=log,
@@ -495,16 +529,21 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         while not stop.wait(0.2):
             pass
         print("fsd-service: draining", file=log, flush=True)
-        drained = worker.stop()
+        drained = worker.stop(force=force)
         counts = worker.monitor.health().sensors
         kinds = ("received", "processed", "dropped", "rejected", "not_owned")
         total = {k: sum(getattr(s, k) for s in counts) for k in kinds}
-        print(
-            f"fsd-service: stopped ({'drained' if drained else 'drain timed out'}): {total}",
-            file=log,
-            flush=True,
-        )
-        return 0 if drained else 1
+        how = "drained" if drained else ("forced" if force.is_set() else "drain timed out")
+        print(f"fsd-service: stopped ({how}): {total}; session closed", file=log, flush=True)
+        code = 0 if drained else (130 if force.is_set() else 1)
+        if worker.threads_alive():
+            for stream in (log, sys.stdout, sys.stderr):
+                try:
+                    stream.flush()
+                except Exception:  # a closed stream must not turn a clean stop into a crash
+                    pass
+            os._exit(code)
+        return code
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

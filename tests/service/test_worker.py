@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, clean_env, start_worker
+from conftest import ROOT, WorkerProcess, clean_env, free_port, start_worker
 
 from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1
 from service.codec import encode_cloud
@@ -258,21 +258,79 @@ def test_sigterm_drains_in_flight_work_and_exits_zero(checkpoint, tmp_path, sess
     assert "stopped (drained)" in w.log()
 
 
-def test_second_signal_exits_at_once(checkpoint, tmp_path, session_to, clouds) -> None:
-    w = start_worker(
-        checkpoint, tmp_path, "--debug-extra-latency-ms", "20000", "--max-wait-ms", "0", worker_id="hard"
-    )
+def _start_stuck_worker(tmp_path, worker_id: str, drain_s: float) -> WorkerProcess:
+    """tests/service/slow_worker.py in its own process (its model never returns), ready on a free port."""
+    port = free_port()
+    log_path = tmp_path / f"stuck-{worker_id}.log"
+    cmd = [sys.executable, str(ROOT / "tests/service/slow_worker.py"), f"tcp/127.0.0.1:{port}", worker_id]
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen([*cmd, str(drain_s)], cwd=ROOT, env=clean_env(), stdout=log, stderr=log)
+    w = WorkerProcess(proc, port, worker_id, log_path)
+    deadline = time.monotonic() + 60
+    while "ready:" not in w.log():
+        assert proc.poll() is None and time.monotonic() < deadline, w.log()
+        time.sleep(0.05)
+    return w
+
+
+def _stuck_batch(w: WorkerProcess, session_to, clouds) -> Outputs:
     session = session_to(w.endpoint)
-    pub = cloud_publisher(session, "h")
-    pub.put(encode_cloud(clouds[0], "h", "f", 1, 0))
-    time.sleep(0.5)
-    w.proc.send_signal(signal.SIGTERM)
-    time.sleep(0.5)
-    assert w.proc.poll() is None  # still draining the 20 s batch
-    t0 = time.monotonic()
-    w.proc.send_signal(signal.SIGTERM)
-    assert w.proc.wait(10) == 130
-    assert time.monotonic() - t0 < 5
+    out = Outputs(session)
+    pub = cloud_publisher(session, "st")
+    pub.put(encode_cloud(clouds[0], "st", "f", 1, 0))
+    deadline = time.monotonic() + 30
+    while True:  # bounded poll until the cloud is inside the model
+        hs = query_health(session, w.worker_id, 2.0)
+        if hs and any(s.in_flight for s in hs[0].sensors):
+            return out
+        assert time.monotonic() < deadline, (hs, w.log())
+        time.sleep(0.05)
+
+
+def test_sigterm_with_a_batch_stuck_past_the_drain_timeout_shuts_down_cleanly(
+    tmp_path, session_to, clouds
+) -> None:
+    """Issue 13 defect 4: the drain times out with a batch in the model. No abort (it was exit -6); the
+    batch is counted as dropped, "stopped" is published with exact counters, the session closes, exit 1."""
+    w = _start_stuck_worker(tmp_path, "stuck", 1.0)
+    try:
+        out = _stuck_batch(w, session_to, clouds)
+        w.proc.send_signal(signal.SIGTERM)
+        assert w.proc.wait(30) == 1, w.log()
+    finally:
+        if w.proc.poll() is None:
+            w.proc.kill()
+    log = w.log()
+    assert "terminate called" not in log and "Traceback" not in log, log
+    assert "stopped (drain timed out)" in log and "session closed" in log, log
+    health = out.drain(HealthV1, 1.0)
+    assert health and health[-1].state == "stopped", [h.state for h in health]
+    (s,) = health[-1].sensors
+    assert (s.received, s.processed, s.dropped, s.in_flight, s.queue_depth) == (1, 0, 1, 0, 0), s
+    assert out.drain(DetectionsV1, 0.1) == [] and out.drain(ErrorV1, 0.1) == []
+
+
+def test_second_signal_exits_at_once(tmp_path, session_to, clouds) -> None:
+    """A second signal cuts a long drain short (exit 130) but still publishes "stopped" and closes."""
+    w = _start_stuck_worker(tmp_path, "hard", 100.0)
+    try:
+        out = _stuck_batch(w, session_to, clouds)
+        w.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 30
+        while not any(h.state == "draining" for h in out.drain(HealthV1, 0.1)):
+            assert time.monotonic() < deadline, w.log()
+        assert w.proc.poll() is None  # still draining (100 s allowed)
+        w.proc.send_signal(signal.SIGTERM)
+        assert w.proc.wait(30) == 130, w.log()
+    finally:
+        if w.proc.poll() is None:
+            w.proc.kill()
+    log = w.log()
+    assert "terminate called" not in log and "second signal" in log and "session closed" in log, log
+    health = out.drain(HealthV1, 1.0)
+    assert health and health[-1].state == "stopped", [h.state for h in health]
+    (s,) = health[-1].sensors
+    assert (s.received, s.dropped, s.in_flight) == (1, 1, 0), s
 
 
 @pytest.mark.parametrize(
