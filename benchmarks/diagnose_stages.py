@@ -19,12 +19,7 @@ import torch
 def main() -> None:
     from fsd.data.sources import eval_frames
     from fsd.detector import load_model
-    from fsd.model.box_head import decode_box
-    from fsd.model.grouping import group_points
-    from fsd.model.seg_vote_head import decode_vote
     from fsd.ops.boxes import iou_3d_aligned
-    from fsd.ops.segment import broadcast
-    from fsd.ops.voxelize import voxel_centers, voxelize
     from fsd.targets import first_containing_box
     from fsd.train import frames_to_batch
 
@@ -38,6 +33,8 @@ def main() -> None:
     model, _, _ = load_model(args.checkpoint)
     model.eval()
     cfg = model.cfg
+    if cfg.variant == "plain":
+        raise SystemExit("diagnose_stages needs a variant with segmentation and grouping (agg, nogc, full)")
     k = cfg.num_classes
     thr = cfg.grouping.score_thresh
     # per class: boxes, gt points, gt points above thr, vote error sum, boxes with a group, IoU sum, label ok,
@@ -46,17 +43,10 @@ def main() -> None:
     with torch.inference_mode():
         for frame in eval_frames("sim:val", args.frames):
             batch, targets = frames_to_batch([frame], cfg, "cpu", 0, 5)
-            vox = voxelize(batch.points[:, :3], batch.batch_idx, cfg.voxel.voxel_size, cfg.voxel.pc_range)
-            keep = vox.in_range_mask
-            pts, bidx, p2v = batch.points[keep], batch.batch_idx[keep], vox.point_to_voxel[keep]
-            xyz = pts[:, :3]
-            centers = voxel_centers(vox.voxel_coords, cfg.voxel.voxel_size, cfg.voxel.pc_range)
-            vf = model.encoder(model.vfe(pts, p2v, centers, vox.num_voxels), vox.voxel_coords)
-            off = xyz - broadcast(centers, p2v)
-            seg, vc = model.seg_head.forward_parts([(vf, p2v), (off, None)])
-            offsets = decode_vote(vc)
-            scores = seg.sigmoid()
-            point_box = first_containing_box(xyz, bidx, targets)
+            out = model.forward_stages(batch)  # the model's own stages, not a re-implementation
+            pts, groups, stage1 = out.points, out.groups, out.stage1
+            xyz, scores, offsets = pts.points[:, :3], pts.class_scores, pts.votes
+            point_box = first_containing_box(xyz, pts.batch_idx, targets)
             label = torch.where(point_box >= 0, targets.labels[point_box.clamp_min(0)], -1)
             for c in range(k):
                 fg = scores[:, c] > thr[c]
@@ -69,20 +59,9 @@ def main() -> None:
                 st[c, 1] += int(m.sum())
                 st[c, 2] += int((scores[m, c] > thr[c]).sum())
                 st[c, 3] += float((xyz[m, :2] + offsets[m, c, :2] - targets.boxes[b, :2]).norm(dim=1).sum())
-            groups = group_points(xyz, bidx, seg, offsets, cfg.grouping, None)
             if groups.num_groups == 0:
                 continue
-            gidx, p2g = groups.point_idx, groups.point_to_group
-            raw = torch.cat([xyz / torch.tensor(cfg.sir.xyz_norm), pts[:, 3:]], dim=1)
-            feats = torch.cat(
-                [vf.index_select(0, p2v[gidx]), off[gidx], seg[gidx], vc[gidx, groups.group_class[p2g]]],
-                dim=1,
-            )
-            rel = xyz[gidx] - broadcast(groups.group_center, p2g)
-            _, group_feats = model.sir(raw[gidx], feats, rel, p2g, groups.num_groups)
-            cls_logits, reg = model.box_head(group_feats)
-            boxes = decode_box(reg, groups.group_center)
-            s1, l1 = cls_logits.sigmoid().max(dim=1)
+            s1, l1 = stage1.scores, stage1.labels
             group_box = first_containing_box(groups.group_center, groups.group_batch, targets)
             for b in range(len(targets.boxes)):
                 c = int(targets.labels[b])
@@ -91,7 +70,7 @@ def main() -> None:
                     continue
                 best = inside[s1[inside].argmax()]
                 st[c, 4] += 1
-                st[c, 5] += float(iou_3d_aligned(boxes[best : best + 1], targets.boxes[b : b + 1])[0])
+                st[c, 5] += float(iou_3d_aligned(stage1.boxes[best : best + 1], targets.boxes[b : b + 1])[0])
                 st[c, 6] += int(l1[best] == c)
                 st[c, 7] += len(inside)
     print(

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2/model.pt --frames 60 \
         --write fsd/weights/cpu.pt
 
-Tries higher foreground score thresholds (a uniform scale, then per class by coordinate descent), then one at
+Tries other foreground score thresholds (a uniform scale, then per class by coordinate descent), then one at
 a time longer car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or
 sqrt(stage-1 score x IoU)), then tighter latency caps (kept if within 0.5 AP). Each candidate is scored by
 the mean of the quality-target APs (car / truck / bus 3D@0.5, pedestrian / cyclist 3D@0.25); one row per
@@ -80,7 +80,8 @@ def main() -> None:
     #    turn tries the other scales with the rest fixed). Classes interact: every group is scored for every
     #    class, so loose pedestrian groups on a car become car false positives.
     k = len(names)
-    scales_tried = (1.0, 1.5, 2.0)
+    # sigmoid scores start at 0.25-0.3 and only go up; softmax probabilities start at 0.4-0.5 and go both ways
+    scales_tried = (0.6, 0.8, 1.0, 1.3, 1.6) if base.head.seg_loss == "softmax" else (1.0, 1.5, 2.0)
     best_row = None
     for scale in scales_tried:
         row = run(

@@ -1,10 +1,23 @@
-"""Loss functions of FSD (Sec. 3.5): sigmoid focal loss, L1 and the IoU soft-label BCE."""
+"""Loss functions of FSD (Sec. 3.5): sigmoid focal loss, L1 and the IoU soft-label BCE, and the losses of each
+stage (segmentation + votes, box per group, group correction)."""
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from fsd.model.box_head import direction_loss, encode_box
+from fsd.model.group_correction import decode_residual, encode_residual
+from fsd.model.seg_vote_head import decode_vote, encode_vote
+from fsd.ops.boxes import iou_3d_aligned
+from fsd.targets import match_proposals
+
+if TYPE_CHECKING:
+    from fsd.config import FSDConfig
+    from fsd.model.types import BoxPredictions, Targets
 
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -32,3 +45,100 @@ def iou_soft_label(iou: Tensor) -> Tensor:
 def zero_loss(*tensors: Tensor) -> Tensor:
     """A zero that keeps the graph connected to the given tensors (so every parameter gets a gradient)."""
     return sum((t.sum() * 0.0 for t in tensors), torch.zeros((), device=tensors[0].device))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The detector's losses, one function per stage (called by the stage that owns them in fsd/model/fsd.py)
+
+REG_WEIGHTS = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.2)  # centre, size, sin/cos yaw (official RPN)
+
+
+def segmentation_losses(
+    cfg: FSDConfig, seg_logits: Tensor, vote_codes: Tensor, xyz: Tensor, point_box: Tensor, targets: Targets
+) -> dict[str, Tensor]:
+    """L_sem and L_vote (Sec. 3.2) of points xyz [N, 3] whose first containing box is point_box [N] (or -1).
+
+    Votes are supervised on the ground-truth class's channel of foreground points only.
+    """
+    k = cfg.num_classes
+    head = cfg.head
+    fg = point_box >= 0  # [N]
+    labels = torch.where(fg, targets.labels[point_box.clamp_min(0)], torch.full_like(point_box, k))
+    num_fg = max(1.0, float(fg.sum()))
+    if head.seg_loss == "softmax":
+        # cross entropy over K classes + background (last), background weighted down; mean over weights
+        weights = torch.ones(k + 1, device=seg_logits.device)
+        weights[k] = head.bg_weight
+        ce = F.cross_entropy(seg_logits, labels, reduction="none")  # [N]
+        point_w = weights[labels]  # [N]
+        sem = (ce * point_w).sum() / point_w.sum().clamp_min(1e-6)
+    else:
+        onehot = F.one_hot(labels, k + 1)[:, :k].to(seg_logits.dtype)  # [N, K]
+        sem = sigmoid_focal_loss(seg_logits, onehot, head.focal_alpha, head.focal_gamma) / num_fg
+    w = cfg.loss
+    if bool(fg.any()):
+        fg_idx = torch.nonzero(fg).flatten()
+        box = targets.boxes[point_box[fg_idx]]  # [P, 7]
+        offset = box[:, :3] - xyz[fg_idx]  # [P, 3] metres
+        pred = vote_codes[fg_idx, labels[fg_idx]]  # [P, 3]  the ground-truth class's channel only
+        if head.vote_loss == "metric":
+            scale = (0.5 * torch.sqrt(box[:, 3] ** 2 + box[:, 4] ** 2)).clamp_min(0.5)  # [P]
+            vote = ((decode_vote(pred) - offset).abs().sum(dim=1) / scale).sum() / num_fg
+        else:
+            vote = F.l1_loss(pred, encode_vote(offset), reduction="sum") / num_fg
+    else:
+        vote = zero_loss(vote_codes)
+    return {"loss_sem": w.sem * sem, "loss_vote": w.vote * vote}
+
+
+def box_losses(
+    cfg: FSDConfig, cls_logits: Tensor, reg: Tensor, base: Tensor, box: Tensor, targets: Targets
+) -> dict[str, Tensor]:
+    """Focal class loss and weighted L1 regression of one box per element; box [R] is -1 or a GT index."""
+    pos = box >= 0
+    k = cfg.num_classes
+    labels = torch.where(pos, targets.labels[box.clamp_min(0)], torch.full_like(box, k))
+    onehot = F.one_hot(labels, k + 1)[:, :k].to(cls_logits.dtype)
+    num_pos = max(1.0, float(pos.sum()))
+    cls = sigmoid_focal_loss(cls_logits, onehot, 0.25, 2.0) / num_pos
+    out = {"loss_cls": cfg.loss.cls * cls}
+    if bool(pos.any()):
+        gt = targets.boxes[box[pos]]  # [R+, 7]
+        target = encode_box(gt, base[pos])  # [R+, 8]
+        weights = torch.tensor(REG_WEIGHTS, device=reg.device)
+        reg_loss = ((reg[pos, :8] - target).abs() * weights).sum() / num_pos
+        if reg.shape[1] >= 10:
+            out["loss_dir"] = cfg.loss.dir * direction_loss(reg[pos], gt[:, 6]) / num_pos
+    else:
+        reg_loss = zero_loss(reg)
+        if reg.shape[1] >= 10:
+            out["loss_dir"] = zero_loss(reg)
+    out["loss_reg"] = cfg.loss.reg * reg_loss
+    return out
+
+
+def correction_losses(
+    cfg: FSDConfig, res: Tensor, iou_logits: Tensor, nonempty: Tensor, rois: BoxPredictions, targets: Targets
+) -> dict[str, Tensor]:
+    """L_res (L1 on positives: same-class 3D IoU >= the class's pos_iou) and L_iou (Sec. 3.4) of proposals."""
+    w = cfg.loss
+    best_iou, gt_idx = match_proposals(rois.boxes, rois.labels, rois.batch, targets)
+    pos_thr = torch.tensor(cfg.correction.pos_iou, device=res.device)[rois.labels]
+    pos = (best_iou >= pos_thr) & nonempty & (gt_idx >= 0)
+    if bool(pos.any()):
+        target = encode_residual(targets.boxes[gt_idx[pos]], rois.boxes[pos])
+        res_loss = F.l1_loss(res[pos], target, reduction="sum") / max(1.0, float(pos.sum()))
+    else:
+        res_loss = zero_loss(res)
+    if bool(nonempty.any()):
+        # the IoU branch scores the refined box: q from its IoU with the matched ground truth
+        refined = decode_residual(res.detach(), rois.boxes)
+        has_gt = gt_idx >= 0
+        iou_ref = torch.zeros_like(best_iou)
+        if bool(has_gt.any()):
+            iou_ref[has_gt] = iou_3d_aligned(refined[has_gt], targets.boxes[gt_idx[has_gt]])
+        q = iou_soft_label(iou_ref)
+        iou_loss = soft_bce_with_logits(iou_logits[nonempty], q[nonempty])
+    else:
+        iou_loss = zero_loss(iou_logits)
+    return {"loss_res": w.res * res_loss, "loss_iou": w.iou * iou_loss}

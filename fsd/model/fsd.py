@@ -10,28 +10,26 @@ correction), `full`.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsd.config import FSDConfig
-from fsd.losses import iou_soft_label, sigmoid_focal_loss, soft_bce_with_logits, zero_loss
-from fsd.model.box_head import BoxHead, decode_box, direction_loss, encode_box
-from fsd.model.group_correction import GroupCorrection, decode_residual, encode_residual
+from fsd.losses import box_losses, correction_losses, segmentation_losses, zero_loss
+from fsd.model.box_head import BoxHead, decode_box
+from fsd.model.group_correction import GroupCorrection, decode_residual
 from fsd.model.grouping import group_points, rank_within
 from fsd.model.layers import LinNormAct
-from fsd.model.seg_vote_head import SegVoteHead, decode_vote, encode_vote
+from fsd.model.seg_vote_head import SegVoteHead, decode_vote
 from fsd.model.sir import SIR
 from fsd.model.sst import SparseWindowEncoder
-from fsd.model.types import BoxPredictions, FSDOutput, PointBatch, Targets
+from fsd.model.types import BoxPredictions, FSDOutput, Groups, PointBatch, PointStage, StageOutputs, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev
 from fsd.ops.segment import broadcast, segment_max, segment_mean
 from fsd.ops.voxelize import voxel_centers, voxelize
-from fsd.targets import first_containing_box, match_proposals
-
-REG_WEIGHTS = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.2)  # centre, size, sin/cos yaw (official RPN)
+from fsd.targets import first_containing_box
 
 
 class StageTimer:
@@ -85,15 +83,69 @@ class FSD(nn.Module):
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: PointBatch, targets: Targets | None = None) -> FSDOutput:
+        """Final detections of the batch; losses iff targets are given."""
+        out = self.forward_stages(batch, targets)
+        d = out.detections
+        return FSDOutput(d.boxes.detach(), d.scores.detach(), d.labels, d.batch, out.losses, out.stats)
+
+    def forward_stages(self, batch: PointBatch, targets: Targets | None = None) -> StageOutputs:
+        """The whole pipeline, returning every stage's output (Fig. 3): each stage assembles its own input
+        and returns its losses; this method only wires them."""
         cfg = self.cfg
-        device = batch.points.device
-        timer = StageTimer(batch.profile, device)
+        timer = StageTimer(batch.profile, batch.points.device)
+        losses: dict[str, Tensor] | None = {} if targets is not None else None
+        pts, stats = self._encode(batch, timer)
+        if cfg.variant == "plain":
+            stage1, plain_losses = self._plain(pts, targets)
+            timer.mark("heads")
+            if losses is not None:
+                losses.update(plain_losses)
+            dets = self._final_nms(stage1)
+            timer.mark("nms")
+            stats.update(timer.times)
+            return StageOutputs(None, None, stage1, None, None, dets, losses, stats)
+
+        pts, seg_losses = self._segment(pts, targets)
+        timer.mark("heads")
+        step = targets.step if (targets is not None and self.training) else None
+        xyz = pts.points[:, :3]
+        groups = group_points(xyz, pts.batch_idx, pts.class_scores, pts.votes, cfg.grouping, step)
+        stats.update(fg_points=float(len(groups.point_idx)), groups=float(groups.num_groups))
+        timer.mark("grouping")
+        stage1, group_losses = self._recognise(pts, groups, targets)
+        timer.mark("sir")
+        if losses is not None:
+            losses.update(seg_losses)
+            losses.update(group_losses)
+        if cfg.variant in ("agg", "nogc"):
+            dets = self._final_nms(stage1)
+            timer.mark("nms")
+            stats.update(timer.times)
+            return StageOutputs(pts, groups, stage1, None, None, dets, losses, stats)
+
+        rois = self._select_proposals(stage1, targets)
+        stats["proposals"] = float(len(rois.boxes))
+        refined, rank_scores, corr_losses = self._correct(pts, rois, targets)
+        timer.mark("correction")
+        if losses is not None:
+            losses.update(corr_losses)
+        dets = self._final_nms(refined, rank_scores=rank_scores)
+        timer.mark("nms")
+        stats.update(timer.times)
+        return StageOutputs(pts, groups, stage1, rois, refined, dets, losses, stats)
+
+    # ------------------------------------------------------------------------------------------------
+    def _encode(self, batch: PointBatch, timer: StageTimer) -> tuple[PointStage, dict[str, float]]:
+        """Dynamic voxelization, voxel feature encoder, sparse window attention (Sec. 3.1).
+
+        Returns a PointStage whose head outputs are still empty (filled by _segment).
+        """
+        cfg = self.cfg
         vox = voxelize(batch.points[:, :3], batch.batch_idx, cfg.voxel.voxel_size, cfg.voxel.pc_range)
         keep = vox.in_range_mask
         points = batch.points[keep]  # [N, F]
         batch_idx = batch.batch_idx[keep]  # [N]
         p2v = vox.point_to_voxel[keep]  # [N]
-        xyz = points[:, :3]
         centers = voxel_centers(vox.voxel_coords, cfg.voxel.voxel_size, cfg.voxel.pc_range)  # [V, 3]
         timer.mark("voxelize")
         voxel_feats = self.vfe(points, p2v, centers, vox.num_voxels)  # [V, C]
@@ -104,75 +156,83 @@ class FSD(nn.Module):
             "voxels": float(vox.num_voxels),
             "dropped": float(vox.num_dropped),
         }
-        losses: dict[str, Tensor] | None = {} if targets is not None else None
-        point_box = first_containing_box(xyz, batch_idx, targets) if targets is not None else None
+        offset = points[:, :3] - broadcast(centers, p2v)  # [N, 3]
+        empty = points.new_zeros(0)
+        pts = PointStage(points, batch_idx, p2v, voxel_feats, offset, empty, empty, empty, empty)
+        return pts, stats
 
-        if cfg.variant == "plain":
-            preds = self._plain(voxel_feats, xyz, p2v, vox, targets, point_box, losses)
-            timer.mark("heads")
-            dets = self._final_nms(preds)
-            timer.mark("nms")
-            stats.update(timer.times)
-            return FSDOutput(dets.boxes, dets.scores, dets.labels, dets.batch, losses, stats)
+    def _point_feats(self, pts: PointStage, idx: Tensor) -> Tensor:
+        """Point features [P, C+3] of points idx [P]: voxel feature ++ offset to the voxel centre.
 
-        # point feature = voxel feature ++ offset to the voxel centre, [N, C+3]; it is never materialised for
-        # all N points: the head's first layer multiplies the voxel part per voxel, later stages gather rows
-        offset = xyz - broadcast(centers, p2v)  # [N, 3]
+        Never materialised for all N points: the seg head's first layer multiplies the voxel part per voxel.
+        """
+        return torch.cat([pts.voxel_feats.index_select(0, pts.point_to_voxel[idx]), pts.voxel_offset[idx]], 1)
 
-        def point_feats(idx: Tensor) -> Tensor:
-            return torch.cat([voxel_feats.index_select(0, p2v[idx]), offset[idx]], dim=1)  # [P, C+3]
-
+    def _segment(self, pts: PointStage, targets: Targets | None) -> tuple[PointStage, dict[str, Tensor]]:
+        """Per-point segmentation and centre voting (Sec. 3.2), with L_sem and L_vote."""
         seg_logits, vote_codes = self.seg_head.forward_parts(
-            [(voxel_feats, p2v), (offset, None)]
+            [(pts.voxel_feats, pts.point_to_voxel), (pts.voxel_offset, None)]
         )  # [N, S], [N, K, 3]
-        offsets = decode_vote(vote_codes)  # [N, K, 3]
+        votes = decode_vote(vote_codes)  # [N, K, 3]
         class_scores = self.seg_head.class_scores(seg_logits.detach())  # [N, K]
-        timer.mark("heads")
-        if targets is not None:
-            losses.update(self._seg_losses(seg_logits, vote_codes, xyz, point_box, targets))
-        step = targets.step if (targets is not None and self.training) else None
-        groups = group_points(xyz, batch_idx, class_scores, offsets, cfg.grouping, step)
-        stats.update(fg_points=float(len(groups.point_idx)), groups=float(groups.num_groups))
-        timer.mark("grouping")
+        pts = replace(
+            pts, seg_logits=seg_logits, vote_codes=vote_codes, votes=votes, class_scores=class_scores
+        )
+        if targets is None:
+            return pts, {}
+        xyz = pts.points[:, :3]
+        point_box = first_containing_box(xyz, pts.batch_idx, targets)  # [N]
+        return pts, segmentation_losses(self.cfg, seg_logits, vote_codes, xyz, point_box, targets)
 
+    def _recognise(
+        self, pts: PointStage, groups: Groups, targets: Targets | None
+    ) -> tuple[BoxPredictions, dict[str, Tensor]]:
+        """Sparse Instance Recognition (Sec. 3.3) and one box per group, with L_cls, L_reg (and L_dir)."""
+        cfg = self.cfg
+        xyz = pts.points[:, :3]
         gidx, p2g, g = groups.point_idx, groups.point_to_group, groups.num_groups
-        raw = torch.cat(
-            [xyz / torch.tensor(cfg.sir.xyz_norm, device=device), points[:, 3:]], dim=1
-        )  # [N, R0]
-        class_vote = vote_codes[gidx, groups.group_class[p2g]].detach()  # [P, 3]
-        feats = torch.cat([point_feats(gidx), seg_logits[gidx].detach(), class_vote], dim=1)  # [P, C']
+        raw = self._raw_channels(pts)  # [N, R0]
+        class_vote = pts.vote_codes[gidx, groups.group_class[p2g]].detach()  # [P, 3]
+        feats = torch.cat(
+            [self._point_feats(pts, gidx), pts.seg_logits[gidx].detach(), class_vote], dim=1
+        )  # [P, C']
         rel = xyz[gidx] - broadcast(groups.group_center, p2g)  # [P, 3]  X - p_avg(X', I)[I]
         if cfg.variant == "agg":
             h = self.agg(torch.cat([raw[gidx], feats, rel], dim=1))  # [P, W]
             group_feats = torch.cat([segment_max(h, p2g, g), segment_mean(h, p2g, g)], dim=1)  # [G, 2W]
         else:
             _, group_feats = self.sir(raw[gidx], feats, rel, p2g, g)  # [G, L*2W]
-        cls_logits, reg = self.box_head(group_feats)  # [G, K], [G, 8]
+        cls_logits, reg = self.box_head(group_feats)  # [G, K], [G, 8 or 10]
         boxes1 = decode_box(reg, groups.group_center)  # [G, 7]
         scores1, labels1 = cls_logits.sigmoid().max(dim=1)  # [G]
         stage1 = BoxPredictions(boxes1, scores1, labels1, groups.group_batch)
-        timer.mark("sir")
-        if targets is not None:
-            losses.update(self._group_losses(cls_logits, reg, groups, targets, group_feats))
+        if targets is None:
+            return stage1, {}
+        if g == 0:
+            z = zero_loss(cls_logits, reg, group_feats)
+            return stage1, {"loss_cls": z, "loss_reg": z, **({"loss_dir": z} if reg.shape[1] >= 10 else {})}
+        # a group is positive if its centre lies inside a ground-truth box
+        box = first_containing_box(groups.group_center, groups.group_batch, targets)  # [G]
+        return stage1, box_losses(cfg, cls_logits, reg, groups.group_center, box, targets)
 
-        if cfg.variant in ("agg", "nogc"):
-            dets = self._final_nms(stage1)
-            timer.mark("nms")
-            stats.update(timer.times)
-            return FSDOutput(dets.boxes, dets.scores, dets.labels, dets.batch, losses, stats)
-
-        rois = self._select_proposals(stage1, targets)
-        stats["proposals"] = float(len(rois.boxes))
-        seg_detached = seg_logits.detach()
+    def _correct(
+        self, pts: PointStage, rois: BoxPredictions, targets: Targets | None
+    ) -> tuple[BoxPredictions, Tensor, dict[str, Tensor]]:
+        """Group correction + SIR2 (Sec. 3.4): refined boxes with final scores, their NMS rank scores (the
+        stage-1 scores), and L_res, L_iou."""
+        cfg = self.cfg
+        seg_detached = pts.seg_logits.detach()
 
         def corr_feats(idx: Tensor) -> Tensor:
-            return torch.cat([point_feats(idx), seg_detached[idx]], dim=1)  # [Q, C+3+K]
+            return torch.cat([self._point_feats(pts, idx), seg_detached[idx]], dim=1)  # [Q, C+3+S]
 
-        res, iou_logits, nonempty = self.correction(xyz, raw, corr_feats, batch_idx, rois.boxes, rois.batch)
+        res, iou_logits, nonempty = self.correction(
+            pts.points[:, :3], self._raw_channels(pts), corr_feats, pts.batch_idx, rois.boxes, rois.batch
+        )
         refined = decode_residual(res, rois.boxes)  # [R, 7]
-        timer.mark("correction")
+        losses = {}
         if targets is not None:
-            losses.update(self._correction_losses(res, iou_logits, nonempty, rois, targets))
+            losses = correction_losses(cfg, res, iou_logits, nonempty, rois, targets)
         iou_scores = iou_logits.sigmoid()
         if cfg.test.final_score == "iou":
             final_scores = iou_scores
@@ -180,122 +240,31 @@ class FSD(nn.Module):
             final_scores = torch.sqrt(iou_scores * rois.scores)
         keep = nonempty & (rois.scores > cfg.test.score_thresh)
         final = BoxPredictions(refined[keep], final_scores[keep], rois.labels[keep], rois.batch[keep])
-        dets = self._final_nms(final, rank_scores=rois.scores[keep])
-        timer.mark("nms")
-        stats.update(timer.times)
-        return FSDOutput(dets.boxes.detach(), dets.scores.detach(), dets.labels, dets.batch, losses, stats)
+        return final, rois.scores[keep], losses
+
+    def _raw_channels(self, pts: PointStage) -> Tensor:
+        """Raw point channels [N, R0]: xyz / xyz_norm, then the extra channels (intensity, ...)."""
+        norm = torch.tensor(self.cfg.sir.xyz_norm, device=pts.points.device)
+        return torch.cat([pts.points[:, :3] / norm, pts.points[:, 3:]], dim=1)
 
     # ------------------------------------------------------------------------------------------------
-    def _seg_losses(
-        self, seg_logits: Tensor, vote_codes: Tensor, xyz: Tensor, point_box: Tensor, targets: Targets
-    ) -> dict[str, Tensor]:
-        k = self.cfg.num_classes
-        head = self.cfg.head
-        fg = point_box >= 0  # [N]
-        labels = torch.where(fg, targets.labels[point_box.clamp_min(0)], torch.full_like(point_box, k))
-        num_fg = max(1.0, float(fg.sum()))
-        if head.seg_loss == "softmax":
-            # cross entropy over K classes + background (last), background weighted down; mean over weights
-            weights = torch.ones(k + 1, device=seg_logits.device)
-            weights[k] = head.bg_weight
-            ce = F.cross_entropy(seg_logits, labels, reduction="none")  # [N]
-            point_w = weights[labels]  # [N]
-            sem = (ce * point_w).sum() / point_w.sum().clamp_min(1e-6)
-        else:
-            onehot = F.one_hot(labels, k + 1)[:, :k].to(seg_logits.dtype)  # [N, K]
-            sem = sigmoid_focal_loss(seg_logits, onehot, head.focal_alpha, head.focal_gamma) / num_fg
-        w = self.cfg.loss
-        if bool(fg.any()):
-            fg_idx = torch.nonzero(fg).flatten()
-            box = targets.boxes[point_box[fg_idx]]  # [P, 7]
-            offset = box[:, :3] - xyz[fg_idx]  # [P, 3] metres
-            pred = vote_codes[fg_idx, labels[fg_idx]]  # [P, 3]  the ground-truth class's channel only
-            if head.vote_loss == "metric":
-                scale = (0.5 * torch.sqrt(box[:, 3] ** 2 + box[:, 4] ** 2)).clamp_min(0.5)  # [P]
-                vote = ((decode_vote(pred) - offset).abs().sum(dim=1) / scale).sum() / num_fg
-            else:
-                vote = F.l1_loss(pred, encode_vote(offset), reduction="sum") / num_fg
-        else:
-            vote = zero_loss(vote_codes)
-        return {"loss_sem": w.sem * sem, "loss_vote": w.vote * vote}
-
-    def _group_losses(
-        self, cls_logits: Tensor, reg: Tensor, groups, targets: Targets, group_feats: Tensor
-    ) -> dict[str, Tensor]:
-        """L_cls and L_reg: a group is positive if its centre lies inside a ground-truth box."""
-        if groups.num_groups == 0:
-            z = zero_loss(cls_logits, reg, group_feats)
-            return {"loss_cls": z, "loss_reg": z, **({"loss_dir": z} if reg.shape[1] >= 10 else {})}
-        box = first_containing_box(groups.group_center, groups.group_batch, targets)  # [G]
-        return self._box_losses(cls_logits, reg, groups.group_center, box, targets)
-
-    def _box_losses(
-        self, cls_logits: Tensor, reg: Tensor, base: Tensor, box: Tensor, targets: Targets
-    ) -> dict[str, Tensor]:
-        """Focal class loss and weighted L1 regression of one box per element; box [R] is -1 or a GT index."""
-        pos = box >= 0
-        k = self.cfg.num_classes
-        labels = torch.where(pos, targets.labels[box.clamp_min(0)], torch.full_like(box, k))
-        onehot = F.one_hot(labels, k + 1)[:, :k].to(cls_logits.dtype)
-        num_pos = max(1.0, float(pos.sum()))
-        cls = sigmoid_focal_loss(cls_logits, onehot, 0.25, 2.0) / num_pos
-        out = {"loss_cls": self.cfg.loss.cls * cls}
-        if bool(pos.any()):
-            gt = targets.boxes[box[pos]]  # [R+, 7]
-            target = encode_box(gt, base[pos])  # [R+, 8]
-            weights = torch.tensor(REG_WEIGHTS, device=reg.device)
-            reg_loss = ((reg[pos, :8] - target).abs() * weights).sum() / num_pos
-            if reg.shape[1] >= 10:
-                out["loss_dir"] = self.cfg.loss.dir * direction_loss(reg[pos], gt[:, 6]) / num_pos
-        else:
-            reg_loss = zero_loss(reg)
-            if reg.shape[1] >= 10:
-                out["loss_dir"] = zero_loss(reg)
-        out["loss_reg"] = self.cfg.loss.reg * reg_loss
-        return out
-
-    def _correction_losses(
-        self, res: Tensor, iou_logits: Tensor, nonempty: Tensor, rois: BoxPredictions, targets: Targets
-    ) -> dict[str, Tensor]:
-        from fsd.ops.boxes import iou_3d_aligned
-
-        w = self.cfg.loss
-        best_iou, gt_idx = match_proposals(rois.boxes, rois.labels, rois.batch, targets)
-        pos_thr = torch.tensor(self.cfg.correction.pos_iou, device=res.device)[rois.labels]
-        pos = (best_iou >= pos_thr) & nonempty & (gt_idx >= 0)
-        if bool(pos.any()):
-            target = encode_residual(targets.boxes[gt_idx[pos]], rois.boxes[pos])
-            res_loss = F.l1_loss(res[pos], target, reduction="sum") / max(1.0, float(pos.sum()))
-        else:
-            res_loss = zero_loss(res)
-        if bool(nonempty.any()):
-            # the IoU branch scores the refined box: q from its IoU with the matched ground truth
-            refined = decode_residual(res.detach(), rois.boxes)
-            has_gt = gt_idx >= 0
-            iou_ref = torch.zeros_like(best_iou)
-            if bool(has_gt.any()):
-                iou_ref[has_gt] = iou_3d_aligned(refined[has_gt], targets.boxes[gt_idx[has_gt]])
-            q = iou_soft_label(iou_ref)
-            iou_loss = soft_bce_with_logits(iou_logits[nonempty], q[nonempty])
-        else:
-            iou_loss = zero_loss(iou_logits)
-        return {"loss_res": w.res * res_loss, "loss_iou": w.iou * iou_loss}
-
-    # ------------------------------------------------------------------------------------------------
-    def _plain(self, voxel_feats, xyz, p2v, vox, targets, point_box, losses) -> BoxPredictions:
+    def _plain(self, pts: PointStage, targets: Targets | None) -> tuple[BoxPredictions, dict[str, Tensor]]:
         """FSD_plain: one box per voxel, regressed from the voxel's point mean."""
-        v = vox.num_voxels
-        base = segment_mean(xyz, p2v, v)  # [V, 3]
-        voxel_batch = vox.voxel_coords[:, 0]
-        cls_logits, reg = self.voxel_head(voxel_feats)  # [V, K], [V, 8]
+        v = len(pts.voxel_feats)
+        base = segment_mean(pts.points[:, :3], pts.point_to_voxel, v)  # [V, 3]
+        voxel_batch = torch.zeros(v, dtype=torch.long, device=base.device)
+        voxel_batch[pts.point_to_voxel] = pts.batch_idx  # [V]  every voxel holds at least one point
+        cls_logits, reg = self.voxel_head(pts.voxel_feats)  # [V, K], [V, 8 or 10]
         boxes = decode_box(reg, base)
         scores, labels = cls_logits.sigmoid().max(dim=1)
+        losses = {}
         if targets is not None:
             box = first_containing_box(base, voxel_batch, targets)  # [V]
-            losses.update(self._box_losses(cls_logits, reg, base, box, targets))
+            losses = box_losses(self.cfg, cls_logits, reg, base, box, targets)
         keep = scores > self.cfg.test.score_thresh
         keep &= rank_within(voxel_batch, torch.where(keep, scores, -1.0)) < 4 * self.cfg.test.max_det
-        return BoxPredictions(boxes[keep].detach(), scores[keep].detach(), labels[keep], voxel_batch[keep])
+        preds = BoxPredictions(boxes[keep].detach(), scores[keep].detach(), labels[keep], voxel_batch[keep])
+        return preds, losses
 
     def _select_proposals(self, stage1: BoxPredictions, targets: Targets | None) -> BoxPredictions:
         """Proposals for group correction.

@@ -67,3 +67,43 @@ class FSDOutput:
     det_batch: Tensor  # [D] int64 sample index
     losses: dict[str, Tensor] | None = None
     stats: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PointStage:
+    """Stage-1 per-point outputs (Sec. 3.1-3.2) of the points inside the model's range.
+
+    points [N, F], batch_idx [N] int64, point_to_voxel [N] int64, voxel_feats [V, C] (encoder output),
+    voxel_offset [N, 3] metres (point minus its voxel centre), seg_logits [N, S] (S = K sigmoid or K + 1
+    softmax), vote_codes [N, K, 3] (sqrt-encoded), votes [N, K, 3] decoded offsets in metres, class_scores
+    [N, K] foreground probabilities.
+    """
+
+    points: Tensor
+    batch_idx: Tensor
+    point_to_voxel: Tensor
+    voxel_feats: Tensor
+    voxel_offset: Tensor
+    seg_logits: Tensor
+    vote_codes: Tensor
+    votes: Tensor
+    class_scores: Tensor
+
+
+@dataclass(frozen=True)
+class StageOutputs:
+    """Every stage of one forward (FSD.forward_stages), for losses, diagnostics and benchmarks.
+
+    points and groups are None for the plain variant; rois and refined are None unless the variant is
+    full. stage1: one box per group (plain: per voxel); rois: the proposals into group correction; refined:
+    the corrected proposals with their final scores, before the final NMS; detections: the final boxes.
+    """
+
+    points: PointStage | None
+    groups: Groups | None
+    stage1: BoxPredictions
+    rois: BoxPredictions | None
+    refined: BoxPredictions | None
+    detections: BoxPredictions
+    losses: dict[str, Tensor] | None
+    stats: dict[str, float]

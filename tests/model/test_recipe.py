@@ -11,6 +11,7 @@ import torch
 from fsd_helpers import TINY, batch_of, permissive
 
 from fsd.config import CPU, config_from_dict, config_to_dict
+from fsd.losses import segmentation_losses
 from fsd.model.fsd import FSD
 from fsd.model.seg_vote_head import SegVoteHead, encode_vote
 from fsd.model.types import BoxPredictions
@@ -77,14 +78,14 @@ def test_softmax_seg_loss_is_low_for_correct_labels_and_weights_background_down(
     good = torch.full((n, k + 1), -10.0)
     good[torch.arange(n), labels] = 10.0
     votes = torch.zeros(n, k, 3)
-    low = model._seg_losses(good, votes, xyz, point_box, targets)["loss_sem"]
+    low = segmentation_losses(model.cfg, good, votes, xyz, point_box, targets)["loss_sem"]
     assert float(low) < 1e-3
     # a wrong background point costs bg_weight times a wrong foreground point
     bad_bg, bad_fg = good.clone(), good.clone()
     bad_bg[20] = good[0]  # background point labelled as the object's class
     bad_fg[0] = good[20]  # object point labelled as background
-    l_bg = float(model._seg_losses(bad_bg, votes, xyz, point_box, targets)["loss_sem"])
-    l_fg = float(model._seg_losses(bad_fg, votes, xyz, point_box, targets)["loss_sem"])
+    l_bg = float(segmentation_losses(model.cfg, bad_bg, votes, xyz, point_box, targets)["loss_sem"])
+    l_fg = float(segmentation_losses(model.cfg, bad_fg, votes, xyz, point_box, targets)["loss_sem"])
     assert math.isclose(l_bg / l_fg, RECIPE.head.bg_weight, rel_tol=1e-3)
 
 
@@ -98,11 +99,11 @@ def test_metric_vote_loss_is_size_normalised(small_frames):
     exact = torch.zeros(2, k, 3)
     exact[:, targets.labels[0]] = encode_vote(box[:3] - xyz)
     seg = torch.zeros(2, k + 1)
-    assert float(model._seg_losses(seg, exact, xyz, point_box, targets)["loss_vote"]) < 1e-6
+    assert float(segmentation_losses(model.cfg, seg, exact, xyz, point_box, targets)["loss_vote"]) < 1e-6
     off = exact.clone()
     off[:, targets.labels[0], 0] = encode_vote(box[:1] - xyz[:, 0] + 0.5)  # 0.5 m error in x
     scale = max(0.5, 0.5 * math.hypot(float(box[3]), float(box[4])))
-    got = float(model._seg_losses(seg, off, xyz, point_box, targets)["loss_vote"])
+    got = float(segmentation_losses(model.cfg, seg, off, xyz, point_box, targets)["loss_vote"])
     assert math.isclose(got, 0.5 / scale, rel_tol=1e-4)
 
 
@@ -139,3 +140,19 @@ def test_final_boxes_on_the_sensor_are_dropped():
     torch.testing.assert_close(kept.boxes, boxes[1:2])
     off = FSD(replace(RECIPE, test=replace(RECIPE.test, ego_radius=0.0))).eval()._final_nms(preds)
     assert len(off.boxes) == 3
+
+
+def test_forward_stages_exposes_every_stage_and_matches_forward(small_frames):
+    cfg = permissive(RECIPE)
+    torch.manual_seed(2)
+    model = FSD(cfg).eval()
+    batch, _ = batch_of(small_frames[:2], cfg)
+    with torch.no_grad():
+        stages = model.forward_stages(batch)
+        out = model(batch)
+    assert stages.groups is not None and stages.points is not None and stages.rois is not None
+    assert len(stages.stage1.boxes) == stages.groups.num_groups > 0
+    assert stages.points.seg_logits.shape == (len(stages.points.points), cfg.num_classes + 1)
+    assert len(stages.refined.boxes) <= len(stages.rois.boxes)
+    torch.testing.assert_close(stages.detections.boxes, out.boxes)
+    torch.testing.assert_close(stages.detections.scores, out.scores)
