@@ -24,8 +24,7 @@ from fsd.data.raw import (
     GroundOffset,
     make_frame,
     normalise_intensity,
-    resolve_ground_offset,
-    z_offset_transform,
+    resolve_mount,
 )
 from fsd.structures import CLASS_NAMES, Frame
 
@@ -126,6 +125,6 @@ def read_av2_sweep(
         ).astype(np.float64)  # [M, 7]
         labels = np.array([av2_label(str(c)) for c in col["category"]], dtype=np.int64)
         counts = col["num_interior_pts"].astype(np.int64)
-    offset = resolve_ground_offset(ground_z_offset, AV2_GROUND_Z_OFFSET, pts)
+    mount = resolve_mount(ground_z_offset, AV2_GROUND_Z_OFFSET, pts)
     name = f"av2/{log_dir.name}/{int(timestamp_ns)}"
-    return make_frame(pts, boxes, labels, z_offset_transform(offset), name, counts)
+    return make_frame(pts, boxes, labels, mount, name, counts)

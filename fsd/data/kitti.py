@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsd.data.raw import GroundOffset, load_info_pickle, make_frame, resolve_ground_offset, z_offset_transform
+from fsd.data.raw import GroundOffset, load_info_pickle, make_frame, resolve_mount
 from fsd.structures import BOX_DIM, CLASS_NAMES, Frame, wrap_angle
 
 #: Height of the HDL-64E above the road in KITTI's recording car (metres). The fixture's ground
@@ -145,8 +145,8 @@ def read_kitti(
     num_points = None
     if info_pkl is not None:
         num_points = _num_points_from_openpcdet_info(Path(info_pkl), frame_id, types)
-    offset = resolve_ground_offset(ground_z_offset, KITTI_GROUND_Z_OFFSET, pts)
-    return make_frame(pts, boxes, labels, z_offset_transform(offset), f"kitti/{frame_id}", num_points)
+    mount = resolve_mount(ground_z_offset, KITTI_GROUND_Z_OFFSET, pts)
+    return make_frame(pts, boxes, labels, mount, f"kitti/{frame_id}", num_points)
 
 
 def _num_points_from_openpcdet_info(info_pkl: Path, frame_id: str, types: list[str]) -> np.ndarray:
@@ -192,8 +192,8 @@ def read_kitti_mmdet3d(bin_path: Path, info_pkl: Path, ground_z_offset: GroundOf
     labels = np.array([kitti_label(MMDET3D_KITTI_CLASSES[int(i["bbox_label_3d"])]) for i in insts], np.int64)
     counts = np.array([int(i.get("num_lidar_pts", -1)) for i in insts], dtype=np.int64)
     boxes = camera_boxes_to_lidar(boxes_cam, lidar2cam)
-    offset = resolve_ground_offset(ground_z_offset, KITTI_GROUND_Z_OFFSET, pts)
-    return make_frame(pts, boxes, labels, z_offset_transform(offset), f"kitti/{bin_path.stem}", counts)
+    mount = resolve_mount(ground_z_offset, KITTI_GROUND_Z_OFFSET, pts)
+    return make_frame(pts, boxes, labels, mount, f"kitti/{bin_path.stem}", counts)
 
 
 def _mmdet3d_entry(data_list: list[dict], bin_path: Path, info_pkl: Path) -> dict:

@@ -25,7 +25,7 @@ from fsd.data.raw import (
     load_info_pickle,
     make_frame,
     normalise_intensity,
-    resolve_ground_offset,
+    resolve_mount,
     z_offset_transform,
 )
 from fsd.structures import CLASS_NAMES, Frame
@@ -92,10 +92,16 @@ def read_nuscenes(
     counts = None
     if info_pkl is not None:
         boxes, labels, counts = _read_info_boxes(Path(info_pkl), pcd_bin)
-    # The estimate ("auto") runs on sensor-frame points; the z offset is unaffected by the turn about z.
-    offset = resolve_ground_offset(ground_z_offset, NUSCENES_GROUND_Z_OFFSET, pts)
+    # The estimate ("auto") runs on sensor-frame points and levels them; the turn about z comes after.
+    if isinstance(ground_z_offset, str):
+        tf = z_offset_transform(0.0, NUSCENES_LIDAR_YAW) @ resolve_mount(
+            ground_z_offset, NUSCENES_GROUND_Z_OFFSET, pts
+        )
+    else:
+        offset = NUSCENES_GROUND_Z_OFFSET if ground_z_offset is None else float(ground_z_offset)
+        tf = nuscenes_canonical_from_sensor(offset)
     name = f"nuscenes/{pcd_bin.name.removesuffix('.pcd.bin')}"
-    return make_frame(pts, boxes, labels, nuscenes_canonical_from_sensor(offset), name, counts)
+    return make_frame(pts, boxes, labels, tf, name, counts)
 
 
 def _read_info_boxes(info_pkl: Path, pcd_bin: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

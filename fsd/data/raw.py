@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import importlib
 import pickle
+import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from fsd.data.calibrate import CalibrationWarning, MountConfig, detect_intensity_scale, estimate_mount
 from fsd.structures import BOX_DIM, Frame
 
-#: How a caller sets the ground height: metres of sensor height above the ground (added to z), or "auto"
-#: to estimate it from the cloud with ``estimate_ground_z``.
+#: How a caller sets the mounting: metres of sensor height above the ground (added to z), or "auto" to
+#: estimate the ground plane (height, roll, pitch) from the cloud with ``fsd.data.calibrate.estimate_mount``.
 GroundOffset = float | Literal["auto"]
 
 
@@ -40,50 +43,53 @@ def z_offset_transform(ground_z_offset: float, yaw: float = 0.0) -> np.ndarray:
 
 
 def estimate_ground_z(points: np.ndarray, r_min: float = 5.0, r_max: float = 15.0) -> float:
-    """Ground height estimate (metres, in the points' frame): the densest low z-band of a near ring.
+    """Ground height (metres, in the points' frame) below the sensor: z of the fitted ground plane at x = y = 0.
 
-    points: [N, >=3]. Takes points with horizontal range in [r_min, r_max], histograms z in 5 cm bins over
-    the lowest metre above the 1st percentile, and returns the median z of points within 0.15 m of the
-    densest bin. Raises ValueError when the ring holds fewer than 50 points.
+    points: [N, >=3]. The plane is ``estimate_mount``'s on the ring [r_min, r_max] m. Raises ValueError
+    with the estimator's reason when the ring shows no ground below the sensor.
     """
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"points must be [N, >=3], got {pts.shape}")
-    rng = np.hypot(pts[:, 0], pts[:, 1])
-    z = pts[(rng >= r_min) & (rng <= r_max), 2].astype(np.float64)
-    z = z[np.isfinite(z)]
-    if len(z) < 50:
-        raise ValueError(f"cannot estimate the ground: only {len(z)} points within {r_min}-{r_max} m")
-    low = np.percentile(z, 1.0)
-    band = z[z < low + 1.0]
-    hist, edges = np.histogram(band, bins=np.arange(low, low + 1.0 + 0.05, 0.05))
-    mode = edges[hist.argmax()] + 0.025
-    return float(np.median(band[np.abs(band - mode) <= 0.15]))
+    est = estimate_mount(points, replace(MountConfig(), r_min=r_min, r_max=r_max, tilt_limit_deg=90.0))
+    if not est.ok:
+        raise ValueError(f"cannot estimate the ground: {est.reason}")
+    return -est.height / float(np.cos(est.roll) * np.cos(est.pitch))
 
 
-def resolve_ground_offset(ground_z_offset: GroundOffset | None, default: float, points: np.ndarray) -> float:
-    """Sensor height above ground in metres: the caller's value, "auto" (estimated), or the default."""
+def resolve_mount(ground_z_offset: GroundOffset | None, default: float, points: np.ndarray) -> np.ndarray:
+    """Canonical-from-sensor [4, 4] of a level mount or an estimated one, before any turn about z.
+
+    ``ground_z_offset``: metres of sensor height (a z lift), None for ``default`` metres, or "auto" to
+    estimate the ground plane from ``points`` [N, >=3] (sensor frame) with ``estimate_mount``: levelling
+    rotation plus lift. When the estimate fails (no ground in view, plane above the sensor, tilt beyond
+    the limit) a ``CalibrationWarning`` names the reason and the ``default`` lift is used instead.
+    """
     if ground_z_offset is None:
-        return float(default)
+        return z_offset_transform(default)
     if isinstance(ground_z_offset, str):
         if ground_z_offset != "auto":
             raise ValueError(f"ground_z_offset must be a number of metres or 'auto', got {ground_z_offset!r}")
-        return -estimate_ground_z(points)
-    return float(ground_z_offset)
+        est = estimate_mount(points)
+        if est.ok:
+            return est.canonical_from_sensor
+        warnings.warn(
+            f"ground_z_offset='auto': {est.reason}; using a level mount {default:g} m above the ground",
+            CalibrationWarning,
+            stacklevel=3,
+        )
+        return z_offset_transform(default)
+    return z_offset_transform(float(ground_z_offset))
 
 
 def normalise_intensity(values: np.ndarray, scale: float | None = None) -> np.ndarray:
     """Intensity [N] to float32 in [0, 1]: divided by ``scale``, or by an automatic scale when None.
 
-    The automatic scale is 1 when every value is <= 1, 255 when every value is <= 255 (8-bit drivers),
-    else the cloud's own maximum (per-cloud, so pass ``scale`` for sensors with wider ranges). Non-finite
-    values become 0; the result is clipped to [0, 1].
+    The automatic scale (``detect_intensity_scale``) is 1 when every value is <= 1, 255 when every value
+    is <= 255 (8-bit drivers), 65535 when every value is <= 65535 (16-bit drivers), else the cloud's own
+    maximum. Non-finite values become 0; the result is clipped to [0, 1].
     """
     v = np.asarray(values, dtype=np.float64)
     v = np.where(np.isfinite(v), v, 0.0)
     if scale is None:
-        vmax = float(v.max()) if len(v) else 0.0
-        scale = 1.0 if vmax <= 1.0 else 255.0 if vmax <= 255.0 else vmax
+        scale = detect_intensity_scale(v)
     if scale <= 0:
         raise ValueError(f"intensity scale must be > 0, got {scale}")
     return np.clip(v / scale, 0.0, 1.0).astype(np.float32)
@@ -131,7 +137,8 @@ def points_to_frame(
     """An unlabelled canonical ``Frame`` from a numeric table [N, C] whose ``columns`` hold x, y, z, intensity.
 
     The intensity column may be None (then 0). Rows with non-finite x, y or z (no-return pixels of
-    organised clouds) are dropped. The default ground offset is 0 (the file's z is kept).
+    organised clouds) are dropped. The default ground offset is 0 (the file's z is kept); "auto" estimates
+    the mount from the cloud (``resolve_mount``).
     """
     data = np.asarray(data)
     if data.ndim != 2:
@@ -149,8 +156,8 @@ def points_to_frame(
     else:
         inten = normalise_intensity(data[keep, columns[3]], intensity_scale)
     pts = np.concatenate([xyz.astype(np.float32), inten[:, None]], axis=1)  # [N, 4]
-    offset = resolve_ground_offset(ground_z_offset, 0.0, pts)
-    return make_frame(pts, np.zeros((0, BOX_DIM)), np.zeros(0, np.int64), z_offset_transform(offset), name)
+    mount = resolve_mount(ground_z_offset, 0.0, pts)
+    return make_frame(pts, np.zeros((0, BOX_DIM)), np.zeros(0, np.int64), mount, name)
 
 
 def _existing_file(path: Path) -> Path:

@@ -169,7 +169,10 @@ def test_helpers():
     t = z_offset_transform(0.0, 0.3)
     np.testing.assert_allclose(t[:2, :2], [[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
     np.testing.assert_allclose(normalise_intensity(np.array([0.0, 0.5, 1.0])), [0, 0.5, 1])
-    np.testing.assert_allclose(normalise_intensity(np.array([0, 1000, np.nan])), [0, 1, 0])
+    np.testing.assert_allclose(
+        normalise_intensity(np.array([0, 1000, np.nan])), [0, 1000 / 65535, 0]
+    )  # 16-bit
+    np.testing.assert_allclose(normalise_intensity(np.array([0, 70000.0])), [0, 1])  # wider: own max
     np.testing.assert_allclose(normalise_intensity(np.array([0, 10]), 20.0), [0, 0.5])
     assert normalise_intensity(np.zeros(0)).shape == (0,)
 
