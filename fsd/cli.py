@@ -52,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--score-thresh", type=float, default=0.0)
     de.add_argument("--json", action="store_true", help="print JSON instead of a table")
     de.add_argument("--png", default=None, help="write a bird's-eye view here")
+    de.add_argument(
+        "--no-calibrate",
+        action="store_true",
+        help="pcd/npy/bin: keep the file's frame instead of estimating the ground plane and sensor height",
+    )
 
     be = sub.add_parser("bench", help="latency and range benchmarks")
     bsub = be.add_subparsers(dest="bench", required=True)

@@ -93,12 +93,30 @@ def run_eval(
     return result, format_table(result)
 
 
+#: Formats whose files carry no mounting: `fsd detect` estimates it from the cloud unless told not to.
+UNMOUNTED_FORMATS = ("pcd", "npy", "bin")
+
+
 def run_detect(args) -> str:
-    """`fsd detect`: boxes of one file, in the file's own frame, as a table or JSON."""
-    from fsd.data.readers import read_frame
+    """`fsd detect`: boxes of one file, in the file's own frame, as a table or JSON.
+
+    For formats without a known mounting (UNMOUNTED_FORMATS) the ground plane and height are estimated
+    from the cloud (``fsd.data.calibrate``) unless ``args.no_calibrate``; a failed estimate warns on
+    stderr and keeps the file's frame.
+    """
+    import sys
+
+    from fsd.data.calibrate import calibrate_frame
+    from fsd.data.readers import infer_format, read_frame
     from fsd.detector import load_detector
 
-    frame = read_frame(args.input, args.format)
+    fmt = args.format or infer_format(args.input)
+    frame = read_frame(args.input, fmt)
+    mount = None
+    if fmt in UNMOUNTED_FORMATS and not getattr(args, "no_calibrate", False):
+        frame, mount = calibrate_frame(frame)
+        if not mount.ok:
+            print(f"warning: {args.input}: {mount.summary()} (--no-calibrate to skip)", file=sys.stderr)
     detector = load_detector(args.checkpoint, args.device)
     det = detector.predict([frame.points])[0]
     keep = det.scores >= args.score_thresh
@@ -118,11 +136,37 @@ def run_detect(args) -> str:
         for name, s, b in zip(in_file.names, in_file.scores, in_file.boxes, strict=True)
     ]
     if args.json:
-        return json.dumps({"input": str(args.input), "model": detector.source, "detections": rows}, indent=2)
+        out = {"input": str(args.input), "model": detector.source, "detections": rows}
+        if mount is not None:
+            out["mount"] = mount_json(mount)
+        return json.dumps(out, indent=2)
     lines = [f"{len(rows)} detections from {args.input} ({detector.source})"]
+    if mount is not None:
+        lines.append(mount.summary())
     lines += [
         f"{r['label']:<11} {r['score']:.3f}  x={r['x']:8.2f} y={r['y']:8.2f} z={r['z']:6.2f}  "
         f"l={r['l']:5.2f} w={r['w']:5.2f} h={r['h']:5.2f} yaw={r['yaw']:6.2f}"
         for r in rows
     ]
     return "\n".join(lines)
+
+
+def mount_json(mount) -> dict:
+    """A MountEstimate as JSON-ready values: degrees for angles, the applied transform row-major."""
+    import math
+
+    def num(v: float, nd: int):
+        return None if not math.isfinite(v) else round(float(v), nd)
+
+    return {
+        "status": mount.status,
+        "reason": mount.reason,
+        "height_m": num(mount.height, 4),
+        "roll_deg": num(math.degrees(mount.roll), 3),
+        "pitch_deg": num(math.degrees(mount.pitch), 3),
+        "intensity_scale": mount.intensity_scale,
+        "confidence": round(mount.confidence, 3),
+        "num_ground_points": mount.num_ground_points,
+        "num_clouds": mount.num_clouds,
+        "canonical_from_sensor": [[round(float(v), 6) for v in row] for row in mount.canonical_from_sensor],
+    }
