@@ -366,13 +366,18 @@ class MountCalibrator:
 
 
 def calibrate_frame(frame: Frame, cfg: MountConfig = MountConfig()) -> tuple[Frame, MountEstimate]:
-    """A frame levelled and lifted by the mount estimated from its own points, and that estimate.
+    """A frame still in its file's own frame, levelled and lifted by the mount estimated from its points.
 
-    The estimate runs on ``frame.points`` (for pcd / npy / bin readers: the file's frame) and is composed
-    after the frame's transform, so ``canonical_from_sensor`` still maps the file's frame to the result
-    and detections go back with ``sensor_from_canonical``. An estimate that is not "ok" leaves the frame
-    unchanged (its transform is the identity); the caller decides how to warn (``MountEstimate.summary``).
+    frame: as the pcd / npy / bin readers return it with their default (``canonical_from_sensor`` the
+    identity; ValueError otherwise). Returns the moved frame, whose ``canonical_from_sensor`` is the
+    estimate's, and the estimate; an estimate that is not "ok" leaves the frame as it was (the caller
+    decides how to warn, e.g. with ``MountEstimate.summary``).
     """
+    if not np.array_equal(frame.canonical_from_sensor, np.eye(4)):
+        raise ValueError(
+            f"{frame.name}: calibrate_frame needs a frame in its file's own frame (identity transform); "
+            "pass ground_z_offset='auto' to the reader instead"
+        )
     est = estimate_mount(frame.points, cfg)
     if not est.ok:
         return frame, est
@@ -383,6 +388,6 @@ def calibrate_frame(frame: Frame, cfg: MountConfig = MountConfig()) -> tuple[Fra
         labels=frame.labels,
         name=frame.name,
         num_points=frame.num_points,
-        canonical_from_sensor=tf @ frame.canonical_from_sensor,
+        canonical_from_sensor=tf,
     )
     return out, est
