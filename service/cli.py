@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--max-wait-ms", type=float, help="longest wait to fill a batch, ms (default 5)")
     run.add_argument("--inbox-depth", type=int, help="clouds kept per sensor (default 1: latest wins)")
     run.add_argument("--max-points", type=int, help="most points per cloud (default 2000000)")
+    run.add_argument(
+        "--max-bytes", type=int, help="largest accepted cloud payload, bytes (default 134217728 = 128 MiB)"
+    )
     run.add_argument("--nonfinite", choices=["reject", "drop"], help="NaN/Inf policy (default reject)")
     run.add_argument("--health-period-s", type=float, help="health publication period, s (default 1)")
     run.add_argument("--warn-processing-ms", type=float, help="diagnostic warn threshold, ms (default 200)")
@@ -147,6 +150,7 @@ def _run(args: argparse.Namespace) -> int:
         max_wait_ms=args.max_wait_ms,
         inbox_depth=args.inbox_depth,
         max_points=args.max_points,
+        max_bytes=args.max_bytes,
         nonfinite=args.nonfinite,
         health_period_s=args.health_period_s,
         warn_processing_ms=args.warn_processing_ms,

@@ -32,6 +32,7 @@ class _Counters:
     not_owned: int = 0
     queued: int = 0
     in_flight: int = 0
+    unconfigured: bool = False
     last_seq: int | None = None
     last_stamp_ns: int | None = None
 
@@ -174,6 +175,13 @@ class Monitor:
                 self._sensors[sid].queued -= 1
                 self._sensors[sid].dropped += 1
 
+    def set_unconfigured(self, sensor_id: str, unconfigured: bool) -> None:
+        """Whether no per-sensor settings entry matched the sensor (its clouds are taken as canonical)."""
+        with self._lock:
+            counters = self._sensors.get(sensor_id)
+            if counters is not None:
+                counters.unconfigured = unconfigured
+
     def abandon_in_flight(self) -> int:
         """The drain timed out: clouds still in the model are given up, counted as dropped; returns how many."""
         with self._lock:
@@ -226,6 +234,7 @@ class Monitor:
                     not_owned=c.not_owned,
                     queue_depth=c.queued,
                     in_flight=c.in_flight,
+                    unconfigured=c.unconfigured,
                     last_seq=c.last_seq,
                     last_stamp_ns=c.last_stamp_ns,
                 )

@@ -16,6 +16,7 @@ Threads (DESIGN.md house rule 9: zenoh is an edge):
 
 from __future__ import annotations
 
+import hashlib
 import os
 import queue
 import signal
@@ -37,6 +38,7 @@ from service.predictor import IDENTITY, Predictor, SensorTransform, load_predict
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
 
+_SHARDING_KEY = "fsd/sharding"  # liveliness: fsd/sharding/<input key hash>/<static|dynamic>/<worker_id>
 _ERROR_OUTBOX = 256  # queued ErrorV1 beyond this are counted, not published (a flood must not grow memory)
 
 
@@ -93,6 +95,7 @@ class Worker:
         self._subscriber = None
         self._queryable = None
         self._token = None
+        self._role_token = None
         self._liveliness_sub = None
         self._threads: list[threading.Thread] = []
         self.ownership: Ownership
@@ -113,6 +116,11 @@ class Worker:
         """
         s = self.settings
         self._session = open_session(s)
+        try:
+            self._claim_input_key()
+        except StartupError:
+            self._close()
+            raise
         self._pub_det = self._session.declare_publisher(s.detections_key, **self._small_qos())
         self._pub_lat = self._session.declare_publisher(s.latency_key, **self._small_qos())
         self._pub_health = self._session.declare_publisher(s.health_key, **self._small_qos())
@@ -137,6 +145,32 @@ class Worker:
             self._token = self._session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
         self.monitor.set_state("ready")
         self._outbox.put(("health", None))
+
+    def _claim_input_key(self, timeout_s: float = 1.0) -> None:
+        """Refuse to start next to a worker of the other sharding kind on the same input key; then say ours.
+
+        Static workers do not join the dynamic pool, so a dynamic and a static worker on one input key would
+        both process its sensors (every frame twice). Each worker holds the liveliness token
+        ``fsd/sharding/<hash of input_key>/<sharding>/<worker_id>``; a worker that finds a token of the other
+        kind at start-up raises StartupError. (Two workers starting within the same instant can still miss
+        each other; overlapping but different keys are not detected: give the two kinds disjoint key spaces.)
+        """
+        s = self.settings
+        digest = hashlib.blake2b(s.input_key.encode(), digest_size=8).hexdigest()
+        other = "static" if s.sharding == "dynamic" else "dynamic"
+        found = []
+        for reply in self._session.liveliness().get(f"{_SHARDING_KEY}/{digest}/{other}/*", timeout=timeout_s):
+            if reply.ok is not None:
+                found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        if found:
+            raise StartupError(
+                f"{other} worker(s) {sorted(found)} already serve input key {s.input_key!r}; a {s.sharding} worker "
+                "on the same key would process the same sensors again. Give static and dynamic workers disjoint "
+                "input keys (docs/SCALING.md)."
+            )
+        self._role_token = self._session.liveliness().declare_token(
+            f"{_SHARDING_KEY}/{digest}/{s.sharding}/{s.worker_id}"
+        )
 
     def _join_pool(self, membership: Membership, timeout_s: float = 2.0) -> None:
         """Watch the pool's tokens (history subscriber), then list the live ones once before intake starts.
@@ -208,6 +242,9 @@ class Worker:
         self._close()
 
     def _close(self) -> None:
+        if self._role_token is not None:
+            self._role_token.undeclare()
+            self._role_token = None
         if self._liveliness_sub is not None:
             self._liveliness_sub.undeclare()
             self._liveliness_sub = None
@@ -368,11 +405,20 @@ class Worker:
                 return
 
     def _transform_for(self, sensor_id: str, key: str) -> SensorTransform:
+        """The sensor's transform (cached per key); a sensor no entry matches is flagged in health and log."""
         tf = self._transforms.get(key)
         if tf is None:
             entry = self.settings.sensor_for(sensor_id, key)
             tf = IDENTITY if entry is None else SensorTransform(entry.transform(), entry.intensity_scale)
             self._transforms[key] = tf
+            self.monitor.set_unconfigured(sensor_id, entry is None)
+            if entry is None:
+                self._log_once(
+                    f"unconfigured:{sensor_id}",
+                    f"fsd-service: warning: sensor {sensor_id!r} ({key!r}) matches no --sensors entry: its clouds "
+                    "are taken as canonical (ground at z = 0, intensity in [0, 1]); boxes are likely wrong "
+                    'otherwise. Add e.g. {"sensor_id": "' + sensor_id + '", "z_offset": 1.73}.',
+                )
         return tf
 
     def _run_batch(self, batch: list[tuple[str, _Inbound]]) -> None:

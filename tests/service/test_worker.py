@@ -123,6 +123,7 @@ def test_publisher_to_worker_to_subscriber(worker, session_to, clouds) -> None:
     h = settle(session, worker.worker_id, 3)
     (s,) = [s for s in h.sensors if s.sensor_id == "e2e"]
     assert (s.received, s.processed, s.dropped, s.rejected, s.last_seq) == (3, 3, 0, 0, 2)
+    assert s.unconfigured  # no --sensors entry: flagged (clouds taken as canonical)
     assert h.state == "ready" and h.model is not None
     assert h.diagnostic.last_processing_ms is not None and h.diagnostic.last_processing_ms > 0
 

@@ -1,0 +1,100 @@
+"""Start-up guards and operator warnings (issue 13, defect 5 and the unconfigured-sensor note).
+
+Static and dynamic workers on the same input key are refused at start-up (they would both process its
+sensors); a sensor without per-sensor settings is flagged in health and logged once; --max-bytes reaches
+the codec limits. Workers run in-process with a stand-in model on real loopback zenoh sessions.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from conftest import free_port
+from test_accounting import _errors, _good, _send, _stats
+
+from service import cli
+from service.codec import encode_cloud
+from service.predictor import Predictor
+from service.settings import StartupError, load_worker_settings
+from service.worker import Worker
+
+
+class _Detector:
+    name, version, preset, device = "stub", "0", "test", "cpu"
+    class_names = ("car",)
+
+    def predict(self, clouds: list) -> list:
+        raise AssertionError("no cloud is sent in these tests")
+
+
+class _Predictor(Predictor):
+    def warm_up(self, num_points: int, seed: int = 0) -> float:
+        return 0.0
+
+
+def _worker(worker_id: str, port: int, connect: int | None = None, **over) -> Worker:
+    settings = load_worker_settings(
+        worker_id=worker_id,
+        listen=[f"tcp/127.0.0.1:{port}"],
+        connect=[] if connect is None else [f"tcp/127.0.0.1:{connect}"],
+        **over,
+    )
+    return Worker(settings, _Predictor(_Detector()), log=io.StringIO())
+
+
+@pytest.mark.parametrize("first, second", [("dynamic", "static"), ("static", "dynamic")])
+def test_static_and_dynamic_workers_on_one_input_key_are_refused(first: str, second: str) -> None:
+    p1, p2, p3 = free_port(), free_port(), free_port()
+    a = _worker("a", p1, sharding=first)
+    a.start(ready_timeout_s=30)
+    try:
+        b = _worker("b", p2, connect=p1, sharding=second)
+        with pytest.raises(StartupError, match=f"{first} worker.*'a'.*disjoint"):
+            b.start(ready_timeout_s=30)
+        assert b._session is None  # the refused worker closed its session
+        c = _worker("c", p3, connect=p1, sharding=second, input_key="fixed/*/points")
+        c.start(ready_timeout_s=30)  # a disjoint key is fine
+        assert c.stop(5.0)
+        d = _worker("d", free_port(), connect=p1, sharding=first)
+        d.start(ready_timeout_s=30)  # the same kind is fine
+        assert d.stop(5.0)
+    finally:
+        a.stop(5.0)
+
+
+def test_unconfigured_sensor_is_flagged_in_health_and_logged_once() -> None:
+    sensors = [{"sensor_id": "kitti", "z_offset": 1.73}]
+    w = Worker(load_worker_settings(worker_id="u", sharding="static", sensors=sensors), log=io.StringIO())
+    for sid in ("kitti", "raw", "raw"):
+        _send(w, sid, _good(sid))
+    assert _errors(w) == []
+    for sid, item in w._inbox.take(8):
+        w._transform_for(sid, item.key)
+    w._transforms.clear()  # a later key of the same sensor must not log again
+    w._transform_for("raw", "lidar/raw/points")
+    assert (_stats(w, "kitti").unconfigured, _stats(w, "raw").unconfigured) == (False, True)
+    log = w._log.getvalue()
+    assert log.count("warning: sensor 'raw'") == 1 and "kitti" not in log
+
+
+def test_max_bytes_flag_reaches_the_codec_limits(monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.worker
+
+    seen = []
+
+    def fake_run_worker(settings) -> int:
+        seen.append(settings)
+        return 0
+
+    monkeypatch.setattr(service.worker, "run_worker", fake_run_worker)
+    assert cli.main(["run", "--max-bytes", "4096", "--listen", "tcp/127.0.0.1:0"]) == 0
+    (settings,) = seen
+    assert settings.max_bytes == 4096 and settings.codec_limits().max_bytes == 4096
+    w = Worker(settings, log=io.StringIO())
+    _send(w, "front", _good("front"))  # 4 points: under the limit
+    _send(w, "front", encode_cloud(np.zeros((300, 4), np.float32), "front", "f", 1, 1))  # 4.8 kB: over
+    (err,) = _errors(w)
+    assert (err.code, err.limit) == ("limit", "bytes <= 4096")
+    assert _stats(w, "front").queue_depth == 1
