@@ -2,7 +2,9 @@
 
 from fsd.structures import CLASS_NAMES, Detections, Frame
 
-__all__ = ["CLASS_NAMES", "Detections", "Frame", "load_detector"]
+__version__ = "0.1.0"  # the one place the version is written (pyproject.toml reads it)
+
+__all__ = ["CLASS_NAMES", "Detections", "Frame", "__version__", "load_detector"]
 
 
 def load_detector(path_or_preset: str = "cpu", device: str = "cpu"):

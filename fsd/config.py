@@ -150,6 +150,28 @@ class FSDConfig:
     test: TestConfig = field(default_factory=TestConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
+    def __post_init__(self) -> None:
+        """Per-class settings must have one entry per class (a sixth class would fail deep in grouping)."""
+        k = len(self.class_names)
+        if k == 0:
+            raise ValueError("class_names must name at least one class")
+        per_class = {
+            "grouping.score_thresh": self.grouping.score_thresh,
+            "grouping.cluster_cell": self.grouping.cluster_cell,
+            "grouping.link_dist": self.grouping.link_dist,
+            "grouping.warmup_topk": self.grouping.warmup_topk,
+            "correction.pos_iou": self.correction.pos_iou,
+        }
+        for name, values in per_class.items():
+            if len(values) != k:
+                raise ValueError(f"{name} has {len(values)} entries for {k} classes {self.class_names}")
+        if self.in_channels < 3:
+            raise ValueError(f"in_channels must be >= 3 (x, y, z), got {self.in_channels}")
+        if any(v <= 0 for v in self.voxel.voxel_size):
+            raise ValueError(f"voxel.voxel_size must be positive, got {self.voxel.voxel_size}")
+        if self.test.ego_radius < 0:
+            raise ValueError(f"test.ego_radius must be >= 0 m, got {self.test.ego_radius}")
+
     @property
     def num_classes(self) -> int:
         return len(self.class_names)

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fsd import __version__
 from fsd.config import PRESETS, FSDConfig, config_from_dict, config_to_dict
 from fsd.model.fsd import FSD
 from fsd.model.types import FSDOutput, PointBatch
 from fsd.structures import Detections
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-__version__ = "0.1.0"
 
 
 def make_batch(clouds: list[np.ndarray], in_channels: int, device: torch.device | str) -> PointBatch:
@@ -60,7 +60,7 @@ class Detector:
         self.preset = preset
         self.device = str(device)
         self.source = source
-        self.name = "dense-centerpoint" if hasattr(model, "dense_cfg") else f"fsd-{model.cfg.variant}"
+        self.name = "dense-centerpoint" if _is_dense(model) else f"fsd-{model.cfg.variant}"
         self.version = __version__
         self.class_names = model.cfg.class_names
 
@@ -73,12 +73,19 @@ class Detector:
         return split_output(self.model(batch), len(clouds), self.class_names)
 
 
+def _is_dense(model) -> bool:
+    """Whether a model is the dense counterpart (fsd.model.dense.DenseDetector) rather than FSD."""
+    from fsd.model.dense import DenseDetector
+
+    return isinstance(model, DenseDetector)
+
+
 def model_payload(model) -> dict:
     """What a checkpoint needs to rebuild a model: its config (and the dense counterpart's, if any)."""
     from dataclasses import asdict
 
     payload = {"config": config_to_dict(model.cfg), "model": model.state_dict()}
-    if hasattr(model, "dense_cfg"):
+    if _is_dense(model):
         payload["dense"] = asdict(model.dense_cfg)
     return payload
 

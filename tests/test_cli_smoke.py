@@ -19,3 +19,13 @@ def test_console_script_prints_usage(script: str) -> None:
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()
+
+
+def test_version_has_one_source():
+    import importlib.metadata
+
+    import fsd
+    from fsd.detector import load_detector
+
+    assert importlib.metadata.version("fsd-service") == fsd.__version__
+    assert load_detector("tiny").version == fsd.__version__

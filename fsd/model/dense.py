@@ -26,10 +26,10 @@ from fsd.config import FSDConfig
 from fsd.losses import zero_loss
 from fsd.model.box_head import decode_box, encode_box
 from fsd.model.fsd import StageTimer
-from fsd.model.grouping import rank_within
 from fsd.model.types import BoxPredictions, FSDOutput, PointBatch, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev
+from fsd.ops.runs import rank_within
 from fsd.ops.segment import segment_max, unique_ids
 from fsd.ops.voxelize import voxel_centers, voxelize
 

@@ -19,7 +19,7 @@ from fsd.config import FSDConfig
 from fsd.losses import box_losses, correction_losses, segmentation_losses, zero_loss
 from fsd.model.box_head import BoxHead, decode_box
 from fsd.model.group_correction import GroupCorrection, decode_residual
-from fsd.model.grouping import group_points, rank_within
+from fsd.model.grouping import group_points
 from fsd.model.layers import LinNormAct
 from fsd.model.seg_vote_head import SegVoteHead, decode_vote
 from fsd.model.sir import SIR
@@ -27,6 +27,7 @@ from fsd.model.sst import SparseWindowEncoder
 from fsd.model.types import BoxPredictions, FSDOutput, Groups, PointBatch, PointStage, StageOutputs, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev
+from fsd.ops.runs import rank_within
 from fsd.ops.segment import broadcast, segment_max, segment_mean
 from fsd.ops.voxelize import voxel_centers, voxelize
 from fsd.targets import first_containing_box
@@ -73,7 +74,7 @@ class FSD(nn.Module):
         stage1_feat_ch = point_ch + seg_ch + 3  # point features, segmentation logits, the group's class vote
         if cfg.variant == "agg":
             self.agg = LinNormAct(raw_ch + stage1_feat_ch + 3, cfg.sir.width)
-            group_ch = 2 * cfg.sir.width
+            group_ch = 2 * self.agg.out_channels  # max ++ mean pooling
         else:
             self.sir = SIR(raw_ch, stage1_feat_ch, 3, cfg.sir.width, cfg.sir.num_layers, cfg.sir.gate)
             group_ch = self.sir.out_channels
@@ -239,7 +240,7 @@ class FSD(nn.Module):
         else:
             final_scores = torch.sqrt(iou_scores * rois.scores)
         keep = nonempty & (rois.scores > cfg.test.score_thresh)
-        final = BoxPredictions(refined[keep], final_scores[keep], rois.labels[keep], rois.batch[keep])
+        final = BoxPredictions(refined, final_scores, rois.labels, rois.batch)[keep]
         return final, rois.scores[keep], losses
 
     def _raw_channels(self, pts: PointStage) -> Tensor:
@@ -263,8 +264,7 @@ class FSD(nn.Module):
             losses = box_losses(self.cfg, cls_logits, reg, base, box, targets)
         keep = scores > self.cfg.test.score_thresh
         keep &= rank_within(voxel_batch, torch.where(keep, scores, -1.0)) < 4 * self.cfg.test.max_det
-        preds = BoxPredictions(boxes[keep].detach(), scores[keep].detach(), labels[keep], voxel_batch[keep])
-        return preds, losses
+        return BoxPredictions(boxes, scores, labels, voxel_batch)[keep].detach(), losses
 
     def _select_proposals(self, stage1: BoxPredictions, targets: Targets | None) -> BoxPredictions:
         """Proposals for group correction.
@@ -274,18 +274,12 @@ class FSD(nn.Module):
         ("nms": stage 2 learns on the proposals it will see), plus jittered copies of every ground truth.
         """
         cc = self.cfg.correction
-        boxes, scores, labels, batch = (
-            stage1.boxes.detach(),
-            stage1.scores.detach(),
-            stage1.labels,
-            stage1.batch,
-        )
+        stage1 = stage1.detach()
         if targets is not None and self.training:
             if cc.train_mode == "nms":
-                pred = self._nms_proposals(boxes, scores, labels, batch, cc.train_proposals)
+                pred = self._nms_proposals(stage1, cc.train_proposals)
             else:
-                keep = rank_within(batch, scores) < cc.train_proposals
-                pred = BoxPredictions(boxes[keep], scores[keep], labels[keep], batch[keep])
+                pred = stage1[rank_within(stage1.batch, stage1.scores) < cc.train_proposals]
             gt = targets.boxes.repeat(cc.gt_jitter_copies, 1)  # [M*c, 7]
             dev = gt.device
             noise = torch.randn(len(gt), 7, device=dev)
@@ -294,43 +288,39 @@ class FSD(nn.Module):
             else:
                 centre = noise[:, :3] * 0.2 * torch.tensor([1.0, 1.0, 0.5], device=dev)
             size = gt[:, 3:6] * torch.exp(noise[:, 3:6] * 0.05)
-            jittered = torch.cat([gt[:, :3] + centre, size, gt[:, 6:] + noise[:, 6:] * 0.1], 1)
-            return BoxPredictions(
-                torch.cat([pred.boxes, jittered]),
-                torch.cat([pred.scores, torch.ones(len(gt), device=dev)]),
-                torch.cat([pred.labels, targets.labels.repeat(cc.gt_jitter_copies)]),
-                torch.cat([pred.batch, targets.box_batch.repeat(cc.gt_jitter_copies)]),
+            jittered = BoxPredictions(
+                torch.cat([gt[:, :3] + centre, size, gt[:, 6:] + noise[:, 6:] * 0.1], 1),
+                torch.ones(len(gt), device=dev),
+                targets.labels.repeat(cc.gt_jitter_copies),
+                targets.box_batch.repeat(cc.gt_jitter_copies),
             )
-        return self._nms_proposals(boxes, scores, labels, batch, cc.max_proposals)
+            return BoxPredictions.cat([pred, jittered])
+        return self._nms_proposals(stage1, cc.max_proposals)
 
-    def _nms_proposals(
-        self, boxes: Tensor, scores: Tensor, labels: Tensor, batch: Tensor, cap: int
-    ) -> BoxPredictions:
+    def _nms_proposals(self, stage1: BoxPredictions, cap: int) -> BoxPredictions:
         """Stage-1 boxes above the score threshold, per-sample per-class NMS, at most cap per sample."""
-        keep = scores > self.cfg.test.score_thresh
-        boxes, scores, labels, batch = boxes[keep], scores[keep], labels[keep], batch[keep]
-        kept = batched_nms_bev(boxes, scores, batch * self.cfg.num_classes + labels, self.cfg.test.nms_iou)
-        kept = kept[rank_within(batch[kept], scores[kept]) < cap]
-        return BoxPredictions(boxes[kept], scores[kept], labels[kept], batch[kept])
+        cand = stage1[stage1.scores > self.cfg.test.score_thresh]
+        kept = batched_nms_bev(
+            cand.boxes, cand.scores, cand.batch * self.cfg.num_classes + cand.labels, self.cfg.test.nms_iou
+        )
+        kept = kept[rank_within(cand.batch[kept], cand.scores[kept]) < cap]
+        return cand[kept]
 
     def _final_nms(self, preds: BoxPredictions, rank_scores: Tensor | None = None) -> BoxPredictions:
-        """Per-sample, per-class rotated BEV NMS, then at most max_det boxes per sample."""
+        """Per-sample, per-class rotated BEV NMS, then at most max_det boxes per sample.
+
+        rank_scores [R] (default: the scores) order the NMS; boxes within ego_radius of the sensor are dropped.
+        """
         t = self.cfg.test
         keep = preds.scores > (t.score_thresh if rank_scores is None else -1.0)
         if t.ego_radius > 0:
             # no object can sit on the sensor: boxes there are the vehicle's own returns
             keep &= preds.boxes[:, 0] ** 2 + preds.boxes[:, 1] ** 2 >= t.ego_radius**2
-        boxes, scores, labels, batch = (
-            preds.boxes[keep],
-            preds.scores[keep],
-            preds.labels[keep],
-            preds.batch[keep],
-        )
-        rank = scores if rank_scores is None else rank_scores[keep]
+        cand = preds[keep]
+        rank = cand.scores if rank_scores is None else rank_scores[keep]
         kept = batched_nms_bev(
-            boxes.detach(), rank.detach(), batch * self.cfg.num_classes + labels, t.nms_iou
+            cand.boxes.detach(), rank.detach(), cand.batch * self.cfg.num_classes + cand.labels, t.nms_iou
         )
-        kept = kept[rank_within(batch[kept], scores[kept]) < t.max_det]
-        order = torch.argsort(batch[kept] * 4 - scores[kept].detach().clamp(0, 1), stable=True)
-        kept = kept[order]
-        return BoxPredictions(boxes[kept], scores[kept], labels[kept], batch[kept])
+        kept = kept[rank_within(cand.batch[kept], cand.scores[kept]) < t.max_det]
+        order = torch.argsort(cand.batch[kept] * 4 - cand.scores[kept].detach().clamp(0, 1), stable=True)
+        return cand[kept[order]]

@@ -15,22 +15,8 @@ from torch import Tensor
 from fsd.config import GroupingConfig
 from fsd.model.types import Groups
 from fsd.ops.ccl import connected_components
+from fsd.ops.runs import pack_keys, rank_within
 from fsd.ops.segment import segment_count, segment_mean, unique_ids
-
-
-def rank_within(keys: Tensor, scores: Tensor) -> Tensor:
-    """Rank [N] of each element by descending score among elements with the same key [N]."""
-    if len(keys) == 0:
-        return keys.clone()
-    order = torch.argsort(scores, descending=True, stable=True)
-    order = order[torch.argsort(keys[order], stable=True)]  # [N] by key, then score desc
-    sorted_keys = keys[order]
-    _, run, counts = torch.unique_consecutive(sorted_keys, return_inverse=True, return_counts=True)
-    starts = torch.cumsum(counts, 0) - counts
-    rank_sorted = torch.arange(len(keys), device=keys.device) - starts[run]
-    rank = torch.empty_like(rank_sorted)
-    rank[order] = rank_sorted
-    return rank
 
 
 def foreground_mask(
@@ -68,8 +54,9 @@ def group_class_points(
 ) -> tuple[Tensor, Tensor, int]:
     """Cluster the votes of one class: keep mask [P] bool, component id [P_kept] int64, count."""
     device = voted.device
-    cxy = torch.floor(voted[:, :2] / cell).long() + (1 << 20)  # [P, 2], non-negative
-    cell_key = (batch_idx << 44) + (cxy[:, 0] << 22) + cxy[:, 1]  # [P]
+    # cells relative to +-2^21 cells; votes are bounded by clamping (a vote 2^21 cells away is meaningless)
+    cxy = (torch.floor(voted[:, :2] / cell).long() + (1 << 21)).clamp_(0, (1 << 22) - 1)  # [P, 2]
+    cell_key = pack_keys([(batch_idx, 19), (cxy[:, 0], 22), (cxy[:, 1], 22)], check=False)  # [P]
     cell_id, num_cells, _ = unique_ids(cell_key)
     count = segment_count(cell_id, num_cells)  # [Ccell]
     keep = count[cell_id] >= min_votes  # [P]

@@ -112,13 +112,27 @@ class LinNormAct(nn.Sequential):
         return self.finish(linear_of_concat(weight, parts, bias), folded)
 
 
-def mlp(in_channels: int, hidden: tuple[int, ...], act: str = "relu", norm: Norm = "ln") -> nn.Sequential:
-    """A stack of LinNormAct layers; `.out_channels` is the last width (or the input width if empty)."""
-    layers = []
-    width = in_channels
-    for h in hidden:
-        layers.append(LinNormAct(width, h, act, norm))
-        width = h
-    seq = nn.Sequential(*layers)
-    seq.out_channels = width
-    return seq
+class MLP(nn.Sequential):
+    """A stack of LinNormAct layers with a typed `out_channels` (the last width, or the input width if empty)."""
+
+    def __init__(
+        self, in_channels: int, hidden: tuple[int, ...], act: str = "relu", norm: Norm = "ln"
+    ) -> None:
+        layers = []
+        width = in_channels
+        for h in hidden:
+            layers.append(LinNormAct(width, h, act, norm))
+            width = h
+        super().__init__(*layers)
+        self.out_channels: int = width
+
+    def __getitem__(self, idx):  # type: ignore[override]
+        """A layer, or a plain nn.Sequential of a slice of layers (nn.Sequential would call our __init__)."""
+        if isinstance(idx, slice):
+            return nn.Sequential(*list(self._modules.values())[idx])
+        return super().__getitem__(idx)
+
+
+def mlp(in_channels: int, hidden: tuple[int, ...], act: str = "relu", norm: Norm = "ln") -> MLP:
+    """A stack of LinNormAct layers (an MLP; state_dict keys `0.`, `1.`, ... as an nn.Sequential)."""
+    return MLP(in_channels, hidden, act, norm)

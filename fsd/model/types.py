@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import torch
 from torch import Tensor
 
 
@@ -55,6 +56,26 @@ class BoxPredictions:
     scores: Tensor
     labels: Tensor
     batch: Tensor
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def __getitem__(self, index: Tensor) -> BoxPredictions:
+        """The rows selected by a bool mask [R] or an index tensor, in every field."""
+        return BoxPredictions(self.boxes[index], self.scores[index], self.labels[index], self.batch[index])
+
+    def detach(self) -> BoxPredictions:
+        return BoxPredictions(self.boxes.detach(), self.scores.detach(), self.labels, self.batch)
+
+    @staticmethod
+    def cat(parts: list[BoxPredictions]) -> BoxPredictions:
+        """Rows of several predictions concatenated, field by field."""
+        return BoxPredictions(
+            torch.cat([p.boxes for p in parts]),
+            torch.cat([p.scores for p in parts]),
+            torch.cat([p.labels for p in parts]),
+            torch.cat([p.batch for p in parts]),
+        )
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fsd.ops.runs import expand_ranges
+
 #: Boxes per chunk in the dense points-in-boxes mask.
 MASK_BOX_CHUNK = 64
 #: Candidate (point, box) or (box, box) pairs processed at once.
@@ -157,31 +159,19 @@ def points_in_boxes_pairs(
 
     point_parts: list[Tensor] = []
     box_parts: list[Tensor] = []
-    cum = torch.cumsum(count, 0)
-    num_q = count.shape[0]
-    first = 0
-    while first < num_q:
-        base = int(cum[first - 1]) if first > 0 else 0
-        last = max(int(torch.searchsorted(cum, base + PAIR_CHUNK, side="right")), first + 1)
-        cnt = count[first:last]
-        n_pairs = int(cnt.sum())
-        if n_pairs > 0:
-            local_q = torch.repeat_interleave(torch.arange(first, last, device=device), cnt)  # [P]
-            seg_start = torch.cumsum(cnt, 0) - cnt
-            within = torch.arange(n_pairs, device=device) - torch.repeat_interleave(seg_start, cnt)  # [P]
-            cand_point = order.index_select(0, start.index_select(0, local_q) + within)  # [P]
-            cand_box = q_box.index_select(0, local_q)  # [P]
-            # the test of _inside, with each box's cos/sin/half size computed once per box
-            keep = _inside_offsets(
-                pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box),
-                cos_b.index_select(0, cand_box),
-                sin_b.index_select(0, cand_box),
-                half.index_select(0, cand_box),
-            )
-            keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
-            point_parts.append(cand_point[keep])
-            box_parts.append(cand_box[keep])
-        first = last
+    for local_q, cand_pos in expand_ranges(start, count, PAIR_CHUNK):
+        cand_point = order.index_select(0, cand_pos)  # [P]
+        cand_box = q_box.index_select(0, local_q)  # [P]
+        # the test of _inside, with each box's cos/sin/half size computed once per box
+        keep = _inside_offsets(
+            pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box),
+            cos_b.index_select(0, cand_box),
+            sin_b.index_select(0, cand_box),
+            half.index_select(0, cand_box),
+        )
+        keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
+        point_parts.append(cand_point[keep])
+        box_parts.append(cand_box[keep])
     if not point_parts:
         return empty, empty.clone()
     point_idx = torch.cat(point_parts)

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fsd.ops.runs import expand_ranges
+
 #: Upper bound on candidate pairs expanded at once by the torch backend (bounds its peak memory).
 MAX_CANDIDATES_PER_CHUNK = 4_000_000
 
@@ -142,30 +144,13 @@ def _expand_pairs(
     start: Tensor, count: Tensor, sorted_pts: Tensor, r2: float, out_a: list[Tensor], out_b: list[Tensor]
 ) -> None:
     """Expand query i x candidates [start_i, start_i + count_i) in chunks and keep pairs closer than r."""
-    total = int(count.sum())
-    if total == 0:
+    if int(count.sum()) == 0:
         return
-    device = start.device
-    cum = torch.cumsum(count, 0)  # [N]
-    num = count.shape[0]
-    first = 0
-    while first < num:
-        # Largest slice of queries whose candidates fit in one chunk (always at least one query).
-        base = int(cum[first - 1]) if first > 0 else 0
-        last = int(torch.searchsorted(cum, base + MAX_CANDIDATES_PER_CHUNK, side="right"))
-        last = max(last, first + 1)
-        cnt = count[first:last]
-        n_pairs = int(cnt.sum())
-        if n_pairs > 0:
-            query = torch.repeat_interleave(torch.arange(first, last, device=device), cnt)  # [P]
-            seg_start = torch.cumsum(cnt, 0) - cnt  # [Q]
-            within = torch.arange(n_pairs, device=device) - torch.repeat_interleave(seg_start, cnt)  # [P]
-            cand = start.index_select(0, query) + within  # [P]
-            diff = sorted_pts.index_select(0, query) - sorted_pts.index_select(0, cand)  # [P, D]
-            keep = (diff * diff).sum(dim=1) < r2  # [P]
-            out_a.append(query[keep])
-            out_b.append(cand[keep])
-        first = last
+    for query, cand in expand_ranges(start, count, MAX_CANDIDATES_PER_CHUNK):
+        diff = sorted_pts.index_select(0, query) - sorted_pts.index_select(0, cand)  # [P, D]
+        keep = (diff * diff).sum(dim=1) < r2  # [P]
+        out_a.append(query[keep])
+        out_b.append(cand[keep])
 
 
 def _hook_and_jump(parent: Tensor, a: Tensor, b: Tensor) -> Tensor:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from fsd.ops.runs import pack_keys, rank_in_runs
+
 
 @dataclass(frozen=True)
 class WindowPartition:
@@ -42,17 +44,10 @@ def window_partition(voxel_coords: Tensor, window: tuple[int, int], shifted: boo
     gy = voxel_coords[:, 2] + sy  # [V]
     win_x = torch.div(gx, wx, rounding_mode="floor")
     win_y = torch.div(gy, wy, rounding_mode="floor")
-    key = (voxel_coords[:, 0] << 40) + (win_x << 20) + win_y  # [V] (grid < 2^20 windows per axis)
+    key = pack_keys([(voxel_coords[:, 0], 23), (win_x, 20), (win_y, 20)], check=False)  # [V]
+    # unchecked: voxel coordinates are non-negative grid indices, and a 2^20-window axis is ~4000 km
     in_xy = torch.stack([gx - win_x * wx, gy - win_y * wy], dim=1)  # [V, 2]
     return WindowPartition(window_key=key, in_window_xy=in_xy)
-
-
-def _rank_in_run(sorted_keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """For sorted keys [V]: run id [V], rank inside the run [V], run lengths [R]."""
-    _, run_id, counts = torch.unique_consecutive(sorted_keys, return_inverse=True, return_counts=True)
-    starts = torch.cumsum(counts, 0) - counts  # [R]
-    rank = torch.arange(len(sorted_keys), device=sorted_keys.device) - starts[run_id]  # [V]
-    return run_id, rank, counts
 
 
 def bucket_groups(partition: WindowPartition, buckets: tuple[int, ...]) -> list[TokenGroups]:
@@ -66,12 +61,12 @@ def bucket_groups(partition: WindowPartition, buckets: tuple[int, ...]) -> list[
     if num_tokens == 0:
         return []
     order = torch.argsort(key, stable=True)  # [V]
-    run_id, rank, counts = _rank_in_run(key[order])
+    run_id, rank, counts = rank_in_runs(key[order])
     max_len = buckets[-1]
     # split long windows into chunks of max_len: a (window, chunk) pair is one group
     chunk = torch.div(rank, max_len, rounding_mode="floor")  # [V]
     sub_key = run_id * (int(counts.max()) // max_len + 1) + chunk  # [V], monotone in sorted order
-    sub_run, sub_rank, sub_counts = _rank_in_run(sub_key)
+    sub_run, sub_rank, sub_counts = rank_in_runs(sub_key)
     bucket_len = torch.tensor(buckets, device=device)
     group_bucket = torch.searchsorted(bucket_len, sub_counts)  # [R'] smallest bucket >= count
     out: list[TokenGroups] = []
@@ -106,7 +101,7 @@ def flat_groups(partition: WindowPartition, batch_idx: Tensor, group_size: int, 
     by_raster = torch.argsort(raster, stable=True)  # [V]
     order = by_raster[torch.argsort(key[by_raster], stable=True)]  # [V]; key holds the batch first
     sample = batch_idx[order]  # [V] non-decreasing
-    _, rank, counts = _rank_in_run(sample)
+    _, rank, counts = rank_in_runs(sample)
     groups_per_sample = torch.div(counts + group_size - 1, group_size, rounding_mode="floor")  # [S]
     group_offset = torch.cumsum(groups_per_sample, 0) - groups_per_sample  # [S]
     _, sample_run = torch.unique_consecutive(sample, return_inverse=True)

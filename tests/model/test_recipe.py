@@ -156,3 +156,12 @@ def test_forward_stages_exposes_every_stage_and_matches_forward(small_frames):
     assert len(stages.refined.boxes) <= len(stages.rois.boxes)
     torch.testing.assert_close(stages.detections.boxes, out.boxes)
     torch.testing.assert_close(stages.detections.scores, out.scores)
+
+
+def test_config_rejects_per_class_settings_that_do_not_match_the_classes():
+    import pytest
+
+    with pytest.raises(ValueError, match="grouping.score_thresh has 5 entries for 6 classes"):
+        replace(CPU, class_names=(*CPU.class_names, "trailer"))
+    with pytest.raises(ValueError, match="correction.pos_iou"):
+        replace(CPU, correction=replace(CPU.correction, pos_iou=(0.5,)))
