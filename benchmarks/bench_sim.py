@@ -46,6 +46,7 @@ def main() -> None:
             res = simulate(seed, cfg)
             ms = 1e3 * (time.perf_counter() - t0)
             f = res.frame
+            assert f.num_points is not None  # the simulator stores point counts with its labels
             rows.append(
                 (
                     res.sensor.num_rays,

@@ -19,6 +19,7 @@ import torch
 def main() -> None:
     from fsd.data.sources import eval_frames
     from fsd.detector import load_model
+    from fsd.model.fsd import FSD
     from fsd.ops.boxes import iou_3d_aligned
     from fsd.targets import first_containing_box
     from fsd.train import frames_to_batch
@@ -31,6 +32,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     model, _, _ = load_model(args.checkpoint)
+    if not isinstance(model, FSD):
+        raise SystemExit("diagnose_stages needs an FSD checkpoint, not the dense counterpart")
     model.eval()
     cfg = model.cfg
     if cfg.variant == "plain":
@@ -45,6 +48,7 @@ def main() -> None:
             batch, targets = frames_to_batch([frame], cfg, "cpu", 0, 5)
             out = model.forward_stages(batch)  # the model's own stages, not a re-implementation
             pts, groups, stage1 = out.points, out.groups, out.stage1
+            assert pts is not None and groups is not None  # not the plain variant (refused above)
             xyz, scores, offsets = pts.points[:, :3], pts.class_scores, pts.votes
             point_box = first_containing_box(xyz, pts.batch_idx, targets)
             label = torch.where(point_box >= 0, targets.labels[point_box.clamp_min(0)], -1)

@@ -82,13 +82,13 @@ def main() -> None:
     k = len(names)
     # sigmoid scores start at 0.25-0.3 and only go up; softmax probabilities start at 0.4-0.5 and go both ways
     scales_tried = (0.6, 0.8, 1.0, 1.3, 1.6) if base.head.seg_loss == "softmax" else (1.0, 1.5, 2.0)
-    best_row = None
-    for scale in scales_tried:
-        row = run(
+    uniform = [
+        run(
             {"fg_thresh_scale": (scale,) * k, "vehicle_link_scale": 1.0, "final_score": base.test.final_score}
         )
-        if best_row is None or row["objective"] > best_row["objective"]:
-            best_row = row
+        for scale in scales_tried
+    ]
+    best_row = max(uniform, key=lambda r: r["objective"])  # the first of equals, as a running best
     for c in range(k):
         for scale in scales_tried:
             current = best_row["settings"]["fg_thresh_scale"]
@@ -103,7 +103,7 @@ def main() -> None:
             if row["objective"] > best_row["objective"]:
                 best_row = row
     # 2. then, one at a time: longer vehicle links, the other final score
-    options = {"vehicle_link_scale": (1.5,)}
+    options: dict[str, tuple[object, ...]] = {"vehicle_link_scale": (1.5,)}
     if base.variant == "full":
         options["final_score"] = ("product" if base.test.final_score == "iou" else "iou",)
     for key, values in options.items():

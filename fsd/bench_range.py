@@ -38,6 +38,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -352,7 +353,7 @@ def _time_pair(
     models: dict, batch: PointBatch, warmup: int, runs: int, mem: PeakMemory, device, inp, sparsity, r
 ):
     """Warm up both models, then alternate timed runs; the first timed run of each also records peak memory."""
-    times = {name: [] for name in models}
+    times: dict[str, list[float]] = {name: [] for name in models}
     peak = {}
     stats = {}
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -362,7 +363,7 @@ def _time_pair(
                 model(batch)
         for i in range(runs):
             for name, model in models.items():
-                out = {}
+                out: dict[str, Any] = {}
 
                 def fwd(model=model, out=out):
                     sync()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -14,6 +15,9 @@ from fsd.config import PRESETS, FSDConfig, config_from_dict, config_to_dict
 from fsd.model.fsd import FSD
 from fsd.model.types import FSDOutput, PointBatch
 from fsd.structures import Detections
+
+if TYPE_CHECKING:
+    from fsd.model.dense import DenseDetector
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -54,7 +58,7 @@ def split_output(out: FSDOutput, batch_size: int, class_names: tuple[str, ...]) 
 class Detector:
     """A ready, eval-mode FSD with numpy in and `Detections` out."""
 
-    def __init__(self, model: FSD, preset: str, device: str, source: str) -> None:
+    def __init__(self, model: FSD | DenseDetector, preset: str, device: str, source: str) -> None:
         self.model = model.eval()
         self.cfg: FSDConfig = model.cfg
         self.preset = preset
@@ -90,14 +94,14 @@ def model_payload(model) -> dict:
     return payload
 
 
-def build_from_payload(ckpt: dict):
+def build_from_payload(ckpt: dict) -> FSD | DenseDetector:
     """FSD (or the dense counterpart) from a checkpoint payload, weights loaded."""
     cfg = config_from_dict(ckpt["config"])
     if "dense" in ckpt:
         from fsd.model.dense import DenseConfig, DenseDetector
 
-        dense = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["dense"].items()}
-        model = DenseDetector(cfg, DenseConfig(**dense))
+        dense: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["dense"].items()}
+        model: FSD | DenseDetector = DenseDetector(cfg, DenseConfig(**dense))
     else:
         model = FSD(cfg)
     model.load_state_dict(ckpt["model"])
@@ -111,7 +115,7 @@ def save_checkpoint(path: str | Path, model, preset: str, extra: dict | None = N
     torch.save(payload, Path(path))
 
 
-def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD, str, str]:
+def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD | DenseDetector, str, str]:
     """(model, preset, source) from a checkpoint path or a preset name (its shipped weights if any)."""
     if path_or_preset in PRESETS:
         shipped = WEIGHTS_DIR / f"{path_or_preset}.pt"

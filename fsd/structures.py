@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 #: Detector classes, in label order. Truck and bus are the paper's "large vehicles" (8-18 m).
 CLASS_NAMES: tuple[str, ...] = ("car", "truck", "bus", "pedestrian", "cyclist")
@@ -26,7 +27,7 @@ VEHICLE_CLASSES: tuple[str, ...] = ("car", "truck", "bus")
 BOX_DIM = 7  # x, y, z, l, w, h, yaw
 
 
-def wrap_angle(yaw: np.ndarray) -> np.ndarray:
+def wrap_angle(yaw: npt.ArrayLike) -> np.ndarray:
     """Wrap angles [any] radians to [-pi, pi)."""
     return (np.asarray(yaw) + np.pi) % (2 * np.pi) - np.pi
 

@@ -136,7 +136,7 @@ def run_detect(args) -> str:
         for name, s, b in zip(in_file.names, in_file.scores, in_file.boxes, strict=True)
     ]
     if args.json:
-        out = {"input": str(args.input), "model": detector.source, "detections": rows}
+        out: dict[str, object] = {"input": str(args.input), "model": detector.source, "detections": rows}
         if mount is not None:
             out["mount"] = mount_json(mount)
         return json.dumps(out, indent=2)

@@ -74,7 +74,8 @@ def frames_to_batch(frames: Sequence[Frame], cfg: FSDConfig, device, step: int, 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     """No weight decay on norms and biases."""
-    decay, no_decay = [], []
+    decay: list[nn.Parameter] = []
+    no_decay: list[nn.Parameter] = []
     for name, p in model.named_parameters():
         (no_decay if p.ndim <= 1 or "norm" in name else decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]

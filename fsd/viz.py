@@ -81,7 +81,7 @@ def render_bev(
 
     fig = Figure(figsize=(8, 8), dpi=150, facecolor="black")
     FigureCanvasAgg(fig)
-    ax = fig.add_axes([0.04, 0.04, 0.92, 0.92], facecolor="black")
+    ax = fig.add_axes((0.04, 0.04, 0.92, 0.92), facecolor="black")
     ax.set_xlim(-extent, extent)
     ax.set_ylim(-extent, extent)
     ax.set_aspect("equal")
@@ -99,16 +99,16 @@ def render_bev(
     if len(gt):
         corners = box_corners_bev(gt)
         loops = np.concatenate([corners, corners[:, :1]], axis=1)  # [M, 5, 2]
-        ax.add_collection(LineCollection(loops, colors="white", linewidths=0.9, linestyles="--"))
+        ax.add_collection(LineCollection(list(loops), colors="white", linewidths=0.9, linestyles="--"))
     if len(det):
         palette = ["#ff7f0e", "#d62728", "#9467bd", "#17becf", "#e377c2", "#bcbd22", "#8c564b"]
         colours = [palette[int(lab) % len(palette)] if lab >= 0 else "#aaaaaa" for lab in labels]
         corners = box_corners_bev(det)
         loops = np.concatenate([corners, corners[:, :1]], axis=1)  # [M, 5, 2]
-        ax.add_collection(LineCollection(loops, colors=colours, linewidths=1.1))
+        ax.add_collection(LineCollection(list(loops), colors=colours, linewidths=1.1))
         front = corners[:, [0, 3]].mean(axis=1)  # [M, 2] middle of the front edge
         ticks = np.stack([det[:, :2], front], axis=1)  # [M, 2, 2]
-        ax.add_collection(LineCollection(ticks, colors=colours, linewidths=1.1))
+        ax.add_collection(LineCollection(list(ticks), colors=colours, linewidths=1.1))
         for i, (box, colour) in enumerate(zip(det, colours, strict=True)):
             if abs(box[0]) > extent or abs(box[1]) > extent:
                 continue

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypedDict
 
 import numpy as np
 
@@ -141,15 +141,30 @@ def level_angles(normal: np.ndarray) -> tuple[float, float]:
     return roll, pitch
 
 
-def _fail(status: MountStatus, reason: str, intensity_scale: float, num_clouds: int = 1, **measured):
+class _Measured(TypedDict):
+    """What a plane fit measured: height (m), roll and pitch (rad), and the ground points it rests on."""
+
+    height: float
+    roll: float
+    pitch: float
+    num_ground_points: int
+
+
+def _fail(
+    status: MountStatus,
+    reason: str,
+    intensity_scale: float,
+    num_clouds: int = 1,
+    measured: _Measured | None = None,
+) -> MountEstimate:
     return MountEstimate(
         canonical_from_sensor=np.eye(4),
-        height=float(measured.get("height", np.nan)),
-        roll=float(measured.get("roll", np.nan)),
-        pitch=float(measured.get("pitch", np.nan)),
+        height=float(measured["height"]) if measured is not None else np.nan,
+        roll=float(measured["roll"]) if measured is not None else np.nan,
+        pitch=float(measured["pitch"]) if measured is not None else np.nan,
         intensity_scale=intensity_scale,
         confidence=0.0,
-        num_ground_points=int(measured.get("num_ground_points", 0)),
+        num_ground_points=int(measured["num_ground_points"]) if measured is not None else 0,
         num_clouds=num_clouds,
         status=status,
         reason=reason,
@@ -216,7 +231,9 @@ def estimate_mount(points: np.ndarray, cfg: MountConfig = MountConfig()) -> Moun
     if len(ring) < cfg.min_ground_points:
         return _fail("no_ground", f"no ground in view: only {len(ring)} points {where}", scale)
     cells = _cell_minima(ring, cfg.cell)
-    normal, offset, support = _ransac_plane(cells, cfg) if len(cells) >= 3 else (None, 0.0, 0)
+    normal, offset, support = (
+        _ransac_plane(cells, cfg) if len(cells) >= 3 else (np.array([0.0, 0.0, 1.0]), 0.0, 0)
+    )
     if support < cfg.min_ground_cells:
         return _fail(
             "no_ground",
@@ -227,20 +244,20 @@ def estimate_mount(points: np.ndarray, cfg: MountConfig = MountConfig()) -> Moun
     for band in (0.15, 0.08):
         normal, offset, num_ground = _refit(ring, normal, offset, band)
     roll, pitch = level_angles(normal)
-    measured = {"height": offset, "roll": roll, "pitch": pitch, "num_ground_points": num_ground}
+    measured: _Measured = {"height": offset, "roll": roll, "pitch": pitch, "num_ground_points": num_ground}
     if num_ground < cfg.min_ground_points:
         return _fail(
             "no_ground",
             f"too few ground points: {num_ground} {where} (need {cfg.min_ground_points})",
             scale,
-            **measured,
+            measured=measured,
         )
     if offset < cfg.min_height:
         return _fail(
             "above_sensor",
             f"the lowest plane {where} is {-offset:.2f} m above the sensor: no ground below it",
             scale,
-            **measured,
+            measured=measured,
         )
     tilt = np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0)))
     if tilt > cfg.tilt_limit_deg:
@@ -248,7 +265,7 @@ def estimate_mount(points: np.ndarray, cfg: MountConfig = MountConfig()) -> Moun
             "tilt_limit",
             f"the ground is tilted {tilt:.1f} deg from the sensor's z axis (limit {cfg.tilt_limit_deg:g} deg)",
             scale,
-            **measured,
+            measured=measured,
         )
     confidence = min(1.0, num_ground / (4.0 * cfg.min_ground_points)) * (support / len(cells))
     return MountEstimate(
@@ -324,7 +341,7 @@ class MountCalibrator:
         roll, pitch = level_angles(normal)
         tilt_spread = float(np.median(np.degrees(np.arccos(np.clip(normals @ normal, -1.0, 1.0)))))
         height_spread = float(np.median(np.abs(heights - height)))
-        measured = {
+        measured: _Measured = {
             "height": height,
             "roll": roll,
             "pitch": pitch,
@@ -337,7 +354,7 @@ class MountCalibrator:
                 f"ground found in only {len(good)} of {n} clouds (last failure: {bad.reason})",
                 scale,
                 len(good),
-                **measured,
+                measured,
             )
         if height_spread > self.max_height_spread or tilt_spread > self.max_tilt_spread_deg:
             return _fail(
@@ -347,11 +364,11 @@ class MountCalibrator:
                 f"(limit {self.max_tilt_spread_deg:g})",
                 scale,
                 len(good),
-                **measured,
+                measured,
             )
         if len(good) < self.min_clouds:
             return _fail(
-                "pending", f"{len(good)} of the {self.min_clouds} clouds needed", scale, len(good), **measured
+                "pending", f"{len(good)} of the {self.min_clouds} clouds needed", scale, len(good), measured
             )
         confidence = float(np.mean([f.confidence for f in good])) * len(good) / n
         return MountEstimate(

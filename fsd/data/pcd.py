@@ -142,6 +142,7 @@ def read_pcd(path: Path) -> tuple[np.ndarray, list[str]]:
                 f"{path}: PCD binary data has {len(body)} bytes, header promises {hdr.points} x {rec.itemsize}"
             )
         arr = np.frombuffer(body, dtype=rec, count=hdr.points)
+        assert rec.names is not None  # record_dtype() is a structured dtype
         table = np.concatenate([arr[f].astype(np.float64) for f in rec.names], axis=1).reshape(
             hdr.points, ncols
         )

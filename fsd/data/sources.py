@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 
@@ -45,8 +46,9 @@ def eval_frames(spec: str, num_frames: int | None = None, sim_cfg=None) -> list[
     kind, _, rest = spec.partition(":")
     if kind == "sim":
         from fsd.sim import SimConfig, SimDataset
+        from fsd.sim.simulate import Split
 
-        split = rest or "test"
+        split = cast(Split, rest or "test")  # SimDataset refuses any other name
         ds = SimDataset(split, num_frames or 100, sim_cfg or SimConfig.training())
         return [ds[i] for i in range(len(ds))]
     from fsd.data.readers import load_split

@@ -16,6 +16,7 @@ regression returns, and where the network cannot tell the direction it leaves v 
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -62,7 +63,7 @@ class BoxHead(nn.Module):
         self.shared = mlp(in_channels, (hidden, hidden))
         self.cls = nn.Sequential(mlp(hidden, (hidden // 2,)), nn.Linear(hidden // 2, num_classes))
         self.reg = nn.Sequential(mlp(hidden, (hidden // 2,)), nn.Linear(hidden // 2, self.reg_channels))
-        nn.init.constant_(self.cls[-1].bias, -math.log((1 - 0.01) / 0.01))
+        nn.init.constant_(cast(nn.Linear, self.cls[-1]).bias, -math.log((1 - 0.01) / 0.01))
 
     def forward(self, group_feats: Tensor) -> tuple[Tensor, Tensor]:
         h = self.shared(group_feats)  # [G, H]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -143,7 +144,9 @@ class CenterHead(nn.Module):
         self.shared = conv_bn_relu(in_channels, hidden)
         self.heatmap = nn.Sequential(conv_bn_relu(hidden, hidden), nn.Conv2d(hidden, num_classes, 1))
         self.reg = nn.Sequential(conv_bn_relu(hidden, hidden), nn.Conv2d(hidden, len(REG_NAMES), 1))
-        nn.init.constant_(self.heatmap[-1].bias, -2.19)  # CenterPoint's prior, sigmoid ~ 0.1
+        heatmap_bias = cast(nn.Conv2d, self.heatmap[-1]).bias
+        assert heatmap_bias is not None
+        nn.init.constant_(heatmap_bias, -2.19)  # CenterPoint's prior, sigmoid ~ 0.1
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         h = self.shared(x)  # [B, H', h, w]

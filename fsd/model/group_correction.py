@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from fsd.config import CorrectionConfig
 from fsd.model.layers import mlp
-from fsd.model.sir import SIR
+from fsd.model.sir import SIR, Gate
 from fsd.ops.boxes import points_in_boxes_pairs
 
 GEOMETRY_CHANNELS = 13
@@ -68,7 +68,7 @@ def decode_residual(res: Tensor, rois: Tensor) -> Tensor:
 class GroupCorrection(nn.Module):
     """Gather points in enlarged proposals, run SIR2, predict residual [R, 7] and IoU logit [R]."""
 
-    def __init__(self, point_channels: int, feat_channels: int, cfg: CorrectionConfig, gate: str) -> None:
+    def __init__(self, point_channels: int, feat_channels: int, cfg: CorrectionConfig, gate: Gate) -> None:
         super().__init__()
         self.cfg = cfg
         self.sir = SIR(

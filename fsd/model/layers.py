@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from torch import Tensor, nn
@@ -37,7 +37,11 @@ def rows_of_concat(
     point-level parts are accumulated into that by addmm, so no extra [N, C] pass is made. Chunked inference
     calls rows() per chunk, so a chunk's activations stay in cache.
     """
-    group_terms, point_terms, start = [], [], 0
+    if not parts:
+        raise ValueError("linear_of_concat needs at least one part")
+    group_terms: list[tuple[Tensor, Tensor]] = []
+    point_terms: list[tuple[Tensor, Tensor]] = []
+    start = 0
     for x, ids in parts:
         w = weight[:, start : start + x.shape[1]]
         start += x.shape[1]
@@ -62,6 +66,7 @@ def rows_of_concat(
                 out = x[s:e] @ w.T if final_bias is None else torch.addmm(final_bias, x[s:e], w.T)
             else:
                 out = torch.addmm(out, x[s:e], w.T)
+        assert out is not None  # parts is non-empty (checked above)
         return out
 
     return rows
@@ -91,11 +96,13 @@ class LinNormAct(nn.Sequential):
 
     def fused(self) -> tuple[Tensor, Tensor | None, bool]:
         """(weight [C_out, C_in], bias [C_out] or None, norm_folded): the BatchNorm folded in eval mode."""
-        norm = self[1]
+        linear, norm = cast(nn.Linear, self[0]), self[1]
         if isinstance(norm, nn.BatchNorm1d) and not self.training:
-            scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)  # [C_out]
-            return self[0].weight * scale[:, None], norm.bias - norm.running_mean * scale, True
-        return self[0].weight, None, False
+            mean, var = norm.running_mean, norm.running_var
+            assert mean is not None and var is not None  # built with track_running_stats=True
+            scale = norm.weight * torch.rsqrt(var + norm.eps)  # [C_out]
+            return linear.weight * scale[:, None], norm.bias - mean * scale, True
+        return linear.weight, None, False
 
     def finish(self, y: Tensor, norm_folded: bool) -> Tensor:
         """Norm (unless folded) and activation of a pre-activation y [N, C_out]."""
@@ -126,7 +133,7 @@ class MLP(nn.Sequential):
         super().__init__(*layers)
         self.out_channels: int = width
 
-    def __getitem__(self, idx):  # type: ignore[override]
+    def __getitem__(self, idx):
         """A layer, or a plain nn.Sequential of a slice of layers (nn.Sequential would call our __init__)."""
         if isinstance(idx, slice):
             return nn.Sequential(*list(self._modules.values())[idx])

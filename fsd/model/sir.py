@@ -19,13 +19,14 @@ from torch import Tensor, nn
 from fsd.model.layers import LinNormAct, mlp
 from fsd.ops.segment import segment_max
 
+#: How the relative geometry enters a SIR layer (the `SIRConfig.gate` variant).
+Gate = Literal["concat", "multiplicative"]
+
 
 class SIRLayer(nn.Module):
     """One SIR layer: point features [P, C_in] + relative geometry [P, R] -> [P, W], group feats [G, 2W]."""
 
-    def __init__(
-        self, in_channels: int, rel_channels: int, width: int, gate: Literal["concat", "multiplicative"]
-    ) -> None:
+    def __init__(self, in_channels: int, rel_channels: int, width: int, gate: Gate) -> None:
         super().__init__()
         self.gate = gate
         if gate == "concat":
@@ -58,7 +59,7 @@ class SIR(nn.Module):
         rel_channels: int,
         width: int,
         num_layers: int,
-        gate: Literal["concat", "multiplicative"],
+        gate: Gate,
     ) -> None:
         super().__init__()
         layers = []

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 
@@ -38,7 +40,7 @@ class DynamicVoxelEncoder(nn.Module):
         mean = segment_mean(xyz, point_to_voxel, num_voxels)  # [V, 3]
         # layer 0 on [xyz * s, extras, xyz - mean[I], xyz - centre[I]] without building that [N, F + 6] input:
         # the voxel-level terms are multiplied per voxel, then broadcast (same result as the concatenation)
-        first = self.layers[0]
+        first = cast(LinNormAct, self.layers[0])
         w, bias, folded = first.fused()  # [C, F + 6], BatchNorm folded in eval mode
         f = points.shape[1]
         w_mean, w_centre = w[:, f : f + 3], w[:, f + 3 : f + 6]
@@ -51,6 +53,8 @@ class DynamicVoxelEncoder(nn.Module):
         h = first.finish(h, folded)  # norm (unless folded), activation
         voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
         for layer in self.layers[1:]:
-            h = layer.forward_parts([(h, None), (voxel_feats, point_to_voxel)])  # [N, C] of [h, pooled[I]]
+            h = cast(LinNormAct, layer).forward_parts(
+                [(h, None), (voxel_feats, point_to_voxel)]
+            )  # [N, C] of [h, pooled[I]]
             voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
         return voxel_feats

@@ -408,7 +408,7 @@ def _greedy_nms(boxes: Tensor, scores: Tensor, same_group: Tensor | None, iou_th
     suppress = np.zeros((num, num), dtype=bool)  # [M, M] in score order; row suppresses column
     suppress[i_cpu, j_cpu] = True
     removed = np.zeros(num, dtype=bool)
-    keep = []
+    keep: list[int] = []
     limit = num if max_out is None else int(max_out)
     for k in range(num):
         if len(keep) >= limit:

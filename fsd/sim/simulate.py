@@ -23,6 +23,9 @@ from fsd.sim.scene import Scene, build_scene
 from fsd.sim.sensors import SensorSetup, sample_sensor
 from fsd.structures import Frame
 
+#: The simulated splits (disjoint seed ranges, see SimDataset).
+Split = Literal["train", "val", "test"]
+
 SPLIT_SEED_BASE: dict[str, int] = {"train": 0, "val": 1_000_000, "test": 2_000_000}
 SPLIT_SIZE = 1_000_000  # seeds per split; a split never reaches the next one's range
 
@@ -127,7 +130,7 @@ class SimDataset:
     Seed ranges: train [0, 1e6), val [1e6, 2e6), test [2e6, 3e6), so splits never share a frame.
     """
 
-    def __init__(self, split: Literal["train", "val", "test"], num_frames: int, cfg: SimConfig = SimConfig()):
+    def __init__(self, split: Split, num_frames: int, cfg: SimConfig = SimConfig()):
         if split not in SPLIT_SEED_BASE:
             raise ValueError(f"split must be one of {sorted(SPLIT_SEED_BASE)}, got {split!r}")
         if not 0 <= num_frames <= SPLIT_SIZE:
