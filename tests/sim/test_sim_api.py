@@ -6,8 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import SMALL
 from shapely.geometry import Polygon
+from sim_helpers import SMALL
 
 from fsd.sim import SimConfig, SimDataset, simulate, simulate_frame
 from fsd.sim.scene import rect_corners, rects_overlap

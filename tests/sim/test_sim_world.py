@@ -6,8 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import SMALL, inside_box_loop, primitive_sdf
 from scipy.optimize import brentq
+from sim_helpers import SMALL, inside_box_loop, primitive_sdf
 
 from fsd.sim import SimConfig, simulate
 from fsd.sim.ground import HeightField
