@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
 from pathlib import Path
 
@@ -110,7 +111,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     health = sub.add_parser("health", help="query worker health; exit 0 only when a worker is ready")
     _zenoh_flags(health)
-    health.add_argument("--worker-id", help="one worker (default: any)")
+    which = health.add_mutually_exclusive_group()
+    which.add_argument("--worker-id", help="one worker (default: any)")
+    which.add_argument(
+        "--this-host",
+        action="store_true",
+        help="only workers with the default id of this host (<hostname>-<pid>): in a container, its own "
+        "replica (a container HEALTHCHECK that a hung replica fails)",
+    )
     health.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer")
     health.add_argument("--json", action="store_true", help="print the full HealthV1 JSON")
 
@@ -209,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             return run_echo(settings, args.count, args.duration, not args.no_health)
         from service.tools import run_health
 
-        return run_health(settings, args.worker_id, args.timeout, args.json)
+        worker_id = f"{socket.gethostname()}-$*" if args.this_host else args.worker_id
+        return run_health(settings, worker_id, args.timeout, args.json)
     except StartupError as exc:
         print(f"fsd-service {args.command}: error: {exc}", file=sys.stderr)
         return 2

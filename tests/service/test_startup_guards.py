@@ -98,3 +98,25 @@ def test_max_bytes_flag_reaches_the_codec_limits(monkeypatch: pytest.MonkeyPatch
     (err,) = _errors(w)
     assert (err.code, err.limit) == ("limit", "bytes <= 4096")
     assert _stats(w, "front").queue_depth == 1
+
+
+def test_health_this_host_answers_only_for_this_hosts_default_ids() -> None:
+    """The container HEALTHCHECK form: a ready worker of another host does not make this one healthy."""
+    p1, p2 = free_port(), free_port()
+    other = _worker("elsewhere-1", p1)
+    mine = Worker(
+        load_worker_settings(listen=[f"tcp/127.0.0.1:{p2}"]), _Predictor(_Detector()), log=io.StringIO()
+    )
+    other.start(ready_timeout_s=30)
+    try:
+        args = ["health", "--connect", f"tcp/127.0.0.1:{p1}", "--connect", f"tcp/127.0.0.1:{p2}"]
+        args += ["--timeout", "1"]
+        assert cli.main(args) == 0  # any ready worker
+        assert cli.main([*args, "--this-host"]) == 1  # a ready worker, but not one of this host
+        mine.start(ready_timeout_s=30)  # default id <hostname>-<pid>
+        try:
+            assert cli.main([*args, "--this-host"]) == 0
+        finally:
+            mine.stop(5.0)
+    finally:
+        other.stop(5.0)
