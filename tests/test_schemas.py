@@ -6,7 +6,7 @@ import json
 import typing
 
 import pytest
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 import schemas
 from schemas import (
@@ -21,27 +21,45 @@ from schemas import (
     ModelInfoV1,
     PointCloudV1,
     SensorStatsV1,
+    export,
 )
-from schemas.export import JSONSCHEMA_DIR, export_json_schemas, json_schemas
+from schemas.export import JSONSCHEMA_DIR, export_json_schemas, schema_drift
 
 ALL_MODELS = [*WIRE_MODELS, BoxV1, ModelInfoV1, FrameTimingV1, SensorStatsV1, DiagnosticV1]
 
 
 def test_committed_json_schemas_match_the_models() -> None:
-    expected = json_schemas()
-    committed = {p.name: p.read_text() for p in JSONSCHEMA_DIR.glob("*.json")}
-    assert set(committed) == set(expected), "run `python -m schemas.export` and commit schemas/jsonschema"
-    for name, text in expected.items():
-        assert committed[name] == text, f"{name} drifted from the model: run `python -m schemas.export`"
+    assert schema_drift() == [], "run `python -m schemas.export` and commit schemas/jsonschema"
 
 
-def test_drift_check_detects_a_change(tmp_path) -> None:
+def test_drift_check_reports_an_edited_file(tmp_path) -> None:
     export_json_schemas(tmp_path)
+    assert schema_drift(tmp_path) == []
     path = tmp_path / "PointCloudV1.json"
     schema = json.loads(path.read_text())
     schema["properties"]["seq"]["description"] = "edited"
     path.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n")
-    assert path.read_text() != json_schemas()["PointCloudV1.json"]
+    assert schema_drift(tmp_path) == ["PointCloudV1.json: drifted from PointCloudV1"]
+    assert export.main(["--check", "--out", str(tmp_path)]) == 1
+    export_json_schemas(tmp_path)  # regenerating repairs it
+    assert schema_drift(tmp_path) == [] and export.main(["--check", "--out", str(tmp_path)]) == 0
+
+
+def test_drift_check_reports_missing_and_extra_files(tmp_path) -> None:
+    export_json_schemas(tmp_path)
+    (tmp_path / "ErrorV1.json").unlink()
+    (tmp_path / "OldV0.json").write_text("{}\n")
+    assert schema_drift(tmp_path) == ["ErrorV1.json: missing", "OldV0.json: no wire model writes it"]
+
+
+def test_drift_check_reports_a_model_edited_without_export() -> None:
+    """A field changed in the model but not exported: the committed files no longer match."""
+
+    class PointCloudV1(schemas.PointCloudV1):  # same name, so the same file
+        seq: int = Field(ge=0, description="Edited without running the export.")
+
+    models = [PointCloudV1 if m is schemas.PointCloudV1 else m for m in WIRE_MODELS]
+    assert schema_drift(JSONSCHEMA_DIR, models) == ["PointCloudV1.json: drifted from PointCloudV1"]
 
 
 @pytest.mark.parametrize("model", ALL_MODELS, ids=lambda m: m.__name__)
