@@ -68,12 +68,65 @@ def test_frame_detections_same_alone_and_in_batch_of_four(small_frames, grouping
             assert torch.equal(l4, l1)
 
 
-def test_empty_and_tiny_inputs():
-    from fsd.model.types import PointBatch
+def _finite(*tensors: torch.Tensor) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in tensors)
 
-    model = FSD(TINY).eval()
+
+def test_empty_and_tiny_inputs():
+    from fsd.model.types import PointBatch, Targets
+
+    torch.manual_seed(0)
+    model = FSD(permissive(TINY)).eval()  # permissive: any point in range makes groups and boxes
+    k = model.cfg.num_classes
     for n in (0, 1, 5):
         pts = torch.rand(n, 4) * 10
         with torch.no_grad():
             out = model(PointBatch(pts, torch.zeros(n, dtype=torch.long), 1))
         assert out.boxes.shape == (len(out.scores), 7)
+        assert len(out.labels) == len(out.det_batch) == len(out.scores)
+        assert _finite(out.boxes, out.scores) and bool((out.det_batch == 0).all())
+    # zero points: zero boxes at every stage, right dtypes
+    empty = PointBatch(torch.zeros(0, 4), torch.zeros(0, dtype=torch.long), 1)
+    with torch.no_grad():
+        stages = model.forward_stages(empty)
+    assert stages.groups is not None and stages.groups.num_groups == 0
+    assert len(stages.stage1.boxes) == len(stages.detections.boxes) == 0
+    out = model(empty)
+    assert out.boxes.shape == (0, 7) and out.labels.dtype == out.det_batch.dtype == torch.long
+    # one point in range: finite per-point outputs and a few finite, in-range detections
+    one = PointBatch(torch.tensor([[10.0, 1.0, 0.8, 0.5]]), torch.zeros(1, dtype=torch.long), 1)
+    with torch.no_grad():
+        stages = model.forward_stages(one)
+        out = model(one)
+    assert stages.points is not None and _finite(stages.points.seg_logits, stages.points.votes)
+    assert 1 <= len(out.boxes) <= k and _finite(out.boxes, out.scores)
+    assert bool(((out.scores >= 0) & (out.scores <= 1)).all()) and bool((out.boxes[:, 3:6] > 0).all())
+    # training on zero or one point with a box: finite losses, all present
+    model.train()
+    box = Targets(torch.tensor([[10.0, 1.0, 0.8, 4.0, 2.0, 1.6, 0.0]]), torch.tensor([0]), torch.tensor([0]))
+    for batch in (empty, one):
+        losses = model(batch, box).losses
+        assert losses is not None and len(losses) == 6
+        assert all(_finite(v) for v in losses.values()), {n: float(v) for n, v in losses.items()}
+
+
+def test_empty_batch_member_leaves_the_others_unchanged(small_frames):
+    """A sample with no points in the middle of a batch: no boxes for it, the same boxes for the rest."""
+    from fsd.model.types import PointBatch
+
+    cfg = permissive(TINY)
+    torch.manual_seed(1)
+    model = FSD(cfg).eval()
+    pair, _ = batch_of(small_frames[:2], cfg)
+    gap = PointBatch(pair.points, torch.where(pair.batch_idx == 1, 2, pair.batch_idx), 3)  # sample 1 empty
+    with torch.no_grad():
+        ref, out = model(pair), model(gap)
+    assert int((out.det_batch == 1).sum()) == 0
+    for before, after in ((0, 0), (1, 2)):
+        sel_ref, sel = ref.det_batch == before, out.det_batch == after
+        assert int(sel.sum()) == int(sel_ref.sum()) > 0
+        b0, s0, l0 = _sorted_dets(ref.boxes[sel_ref], ref.scores[sel_ref], ref.labels[sel_ref])
+        b1, s1, l1 = _sorted_dets(out.boxes[sel], out.scores[sel], out.labels[sel])
+        torch.testing.assert_close(s1, s0, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(b1, b0, atol=1e-3, rtol=1e-4)
+        assert torch.equal(l1, l0)
