@@ -48,6 +48,7 @@ ENV PATH=/opt/venv/bin:$PATH \
 USER 10001:10001
 WORKDIR /home/fsd
 # zenoh is a client of a router in this image's deployments; no port is listened on by default.
-HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 CMD ["fsd-service", "health"]
+# --this-host: the check asks only this container's own worker (a hung replica fails it).
+HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 CMD ["fsd-service", "health", "--this-host"]
 ENTRYPOINT ["fsd-service"]
 CMD ["run"]

@@ -84,7 +84,9 @@ services:
     # SIGTERM drains in-flight work (FSD_DRAIN_TIMEOUT_S) before compose sends SIGKILL.
     stop_grace_period: 20s
     healthcheck:
-      test: ["CMD", "fsd-service", "health"]
+      # --this-host: only this replica's own worker (default id <hostname>-<pid>), so that with
+      # `--scale fsd=N` a hung replica fails its check instead of passing on another replica's answer.
+      test: ["CMD", "fsd-service", "health", "--this-host"]
       interval: 15s
       timeout: 10s
       retries: 3

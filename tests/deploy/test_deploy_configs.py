@@ -138,7 +138,7 @@ def test_compose_structure() -> None:
     fsd = services["fsd"]
     assert "container_name" not in fsd and "ports" not in fsd, "fsd must stay scalable (--scale fsd=N)"
     assert "FSD_WORKER_ID" not in fsd["environment"], "a fixed worker id breaks --scale fsd=N"
-    assert fsd["healthcheck"]["test"] == ["CMD", "fsd-service", "health"]
+    assert fsd["healthcheck"]["test"] == ["CMD", "fsd-service", "health", "--this-host"]
     assert fsd["command"] == ["run"]
     assert services["replay"]["command"][:3] == ["publish", "--source", "sim"]
     assert services["monitor"]["command"] == ["echo"]
@@ -212,7 +212,7 @@ def test_dockerfile_runs_the_worker_as_non_root_with_a_healthcheck() -> None:
     assert ("ENTRYPOINT", '["fsd-service"]') in final_stage
     assert ("CMD", '["run"]') in final_stage
     health = [rest for w, rest in final_stage if w == "HEALTHCHECK"]
-    assert health and health[0].endswith('CMD ["fsd-service", "health"]')
+    assert health and health[0].endswith('CMD ["fsd-service", "health", "--this-host"]')
     args = {rest.split("=")[0]: rest.split("=", 1)[1] for w, rest in ins if w == "ARG" and "=" in rest}
     assert args["BASE_IMAGE"].startswith("python:3.11-slim")
     makefile_torch = re.search(r"TORCH_SPEC \?= torch==(\S+)", (ROOT / "Makefile").read_text())

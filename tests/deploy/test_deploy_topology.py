@@ -111,13 +111,16 @@ def test_compose_topology_as_processes_detections_flow(router_port: int, tmp_pat
                 stderr=subprocess.STDOUT,
                 text=True,
             )
-            # The image's HEALTHCHECK: `fsd-service health` with the worker's environment, until ready.
+            # The compose healthcheck (`fsd-service health --this-host`) with the worker's environment, until
+            # ready: the worker's default id <hostname>-<pid> is this host's, so its own check passes.
             health_env = process_env("fsd", router_port)
+            check = compose_document()["services"]["fsd"]["healthcheck"]["test"]
+            assert check[:3] == ["CMD", "fsd-service", "health"], check
             deadline = time.monotonic() + READY_TIMEOUT_S
             healthy = False
             while time.monotonic() < deadline and procs["worker"].poll() is None:
                 res = subprocess.run(
-                    [sys.executable, "-m", "service.cli", "health", "--timeout", "2"],
+                    [sys.executable, "-m", "service.cli", *check[2:], "--timeout", "2"],
                     env=health_env,
                     cwd=tmp_path,
                     capture_output=True,
