@@ -30,6 +30,17 @@ Sharding = Literal["dynamic", "static"]
 #: Autoware-style diagnostic level: ok; warn when processing exceeds a threshold; error when it stays over.
 DiagnosticLevel = Literal["ok", "warn", "error"]
 
+#: Where a sensor's transform into the canonical frame comes from: an explicit per-sensor entry
+#: (``settings``, always wins), an estimate from the sensor's own clouds (``estimated``), or neither
+#: (``off``: estimation turned off, the clouds are taken as canonical).
+MountSource = Literal["settings", "estimated", "off"]
+
+#: State of a sensor's mount: ``ok`` (the transform is applied), ``pending`` (too few clouds yet),
+#: ``unstable`` (the ground plane moves between clouds), ``no_ground`` (too few ground points),
+#: ``above_sensor`` (the lowest plane is above the sensor, e.g. clouds already canonical), ``tilt_limit``
+#: (tilted beyond the limit), ``off`` (estimation turned off). Only ``ok`` is applied; the rest use the identity.
+MountStatus = Literal["ok", "pending", "unstable", "no_ground", "above_sensor", "tilt_limit", "off"]
+
 #: Why a message was rejected. ``decode``: not a msgpack map; ``schema``: a field is missing, mistyped or
 #: unknown; ``limit``: a size limit was exceeded; ``dtype``: unsupported dtype; ``nonfinite``: NaN or Inf
 #: under the reject policy; ``sensor``: the payload's sensor_id is not the key's sensor (the key is the
@@ -160,6 +171,39 @@ class LatencyV1(_Wire):
     )
 
 
+class MountV1(_Wire):
+    """How one sensor's clouds reach the canonical frame (ground at z = 0, level, intensity in [0, 1]).
+
+    For ``source == "estimated"`` the values are the worker's estimate from the sensor's own clouds (a
+    ground-plane fit over a window of clouds): applied only when ``status == "ok"``. For ``"settings"`` they
+    are read from the matching per-sensor entry; for ``"off"`` nothing is estimated (identity).
+    """
+
+    source: MountSource = Field(description="settings (explicit entry), estimated (from the clouds) or off.")
+    status: MountStatus = Field(description="ok (applied), or why the identity is used instead.")
+    reason: str = Field(description="Why the status is not ok, in words a user can act on; empty when ok.")
+    applied: bool = Field(description="True when this transform moves the sensor's clouds into the model.")
+    height_m: float | None = Field(
+        None, description="Sensor height above the ground (the z lift), metres; None when no plane was found."
+    )
+    roll_deg: float | None = Field(
+        None, description="Roll of the sensor (its y axis tilted up > 0), degrees; None without a plane."
+    )
+    pitch_deg: float | None = Field(
+        None, description="Pitch of the sensor (its x axis tilted down > 0), degrees; None without a plane."
+    )
+    intensity_scale: float = Field(
+        gt=0.0, description="Divisor bringing the sensor's intensity into [0, 1] (1, 255 or 65535)."
+    )
+    confidence: float = Field(
+        ge=0.0, le=1.0, description="Confidence of the estimate in [0, 1]; 1 for settings, 0 when not ok."
+    )
+    num_clouds: int = Field(ge=0, description="Clouds the estimate rests on (0 for settings or off).")
+    num_ground_points: int = Field(
+        ge=0, description="Ground points the estimate rests on, summed over clouds."
+    )
+
+
 class SensorStatsV1(_Wire):
     """Counters of one sensor since the worker started.
 
@@ -185,8 +229,12 @@ class SensorStatsV1(_Wire):
     in_flight: int = Field(ge=0, description="Clouds taken from the inbox whose detections are not out yet.")
     unconfigured: bool = Field(
         False,
-        description="True when no per-sensor entry (--sensors / FSD_SENSORS) matches this sensor: its clouds "
-        "are taken as already canonical (ground at z = 0, intensity in [0, 1]) and boxes may be wrong.",
+        description="True when no per-sensor entry (--sensors / FSD_SENSORS) matches this sensor and no mount "
+        "estimate is applied (estimation off, or its status not ok yet): its clouds are taken as already "
+        "canonical (ground at z = 0, intensity in [0, 1]) and boxes may be wrong.",
+    )
+    mount: MountV1 | None = Field(
+        None, description="How the sensor's clouds reach the canonical frame; None before its first cloud."
     )
     last_seq: int | None = Field(None, description="seq of the last processed cloud, None before the first.")
     last_stamp_ns: int | None = Field(

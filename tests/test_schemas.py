@@ -19,13 +19,14 @@ from schemas import (
     HealthV1,
     LatencyV1,
     ModelInfoV1,
+    MountV1,
     PointCloudV1,
     SensorStatsV1,
     export,
 )
 from schemas.export import JSONSCHEMA_DIR, export_json_schemas, schema_drift
 
-ALL_MODELS = [*WIRE_MODELS, BoxV1, ModelInfoV1, FrameTimingV1, SensorStatsV1, DiagnosticV1]
+ALL_MODELS = [*WIRE_MODELS, BoxV1, ModelInfoV1, FrameTimingV1, SensorStatsV1, DiagnosticV1, MountV1]
 
 
 def test_committed_json_schemas_match_the_models() -> None:
@@ -100,6 +101,19 @@ def _health() -> HealthV1:
         rejected=1,
         queue_depth=0,
         in_flight=0,
+        mount=MountV1(
+            source="estimated",
+            status="ok",
+            reason="",
+            applied=True,
+            height_m=1.73,
+            roll_deg=-0.6,
+            pitch_deg=0.8,
+            intensity_scale=255.0,
+            confidence=0.6,
+            num_clouds=3,
+            num_ground_points=30000,
+        ),
     )
     return HealthV1(
         worker_id="w",
