@@ -66,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--sensors", help='per-sensor settings as JSON, e.g. \'[{"sensor_id":"kitti","z_offset":1.73}]\''
     )
     run.add_argument(
+        "--no-calibrate",
+        dest="calibrate",
+        action="store_const",
+        const=False,
+        help="do not estimate the mount of sensors without a --sensors entry (their clouds are taken as canonical)",
+    )
+    run.add_argument(
+        "--calibrate-period-s",
+        type=float,
+        help="refine an ok mount estimate from one cloud per this many seconds (default 1)",
+    )
+    run.add_argument(
         "--sharding",
         choices=["dynamic", "static"],
         help="dynamic (default): share sensors with the live workers; static: every sensor of --input-key",
@@ -166,6 +178,8 @@ def _run(args: argparse.Namespace) -> int:
         drain_timeout_s=args.drain_timeout_s,
         warmup_points=args.warmup_points,
         sensors=sensors,
+        calibrate=args.calibrate,
+        calibrate_period_s=args.calibrate_period_s,
         sharding=args.sharding,
         static_sensors=args.static_sensors,
         membership_key=args.membership_key,

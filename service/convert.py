@@ -6,10 +6,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from schemas import BoxV1, DetectionsV1, FrameTimingV1, ModelInfoV1, PointCloudV1
+from schemas import BoxV1, DetectionsV1, FrameTimingV1, ModelInfoV1, MountV1, PointCloudV1
 
 if TYPE_CHECKING:
     from fsd.structures import Detections
+    from service.mount import SensorMount
 
 
 def model_info(detector) -> ModelInfoV1:
@@ -64,3 +65,54 @@ def detections_from_message(msg: DetectionsV1) -> Detections:
     scores = np.array([b.score for b in msg.boxes], dtype=np.float32)
     labels = np.array([b.label_id for b in msg.boxes], dtype=np.int64)
     return Detections(boxes, scores, labels, tuple(msg.class_names))
+
+
+def _finite(value: float, digits: int) -> float | None:
+    return round(float(value), digits) if np.isfinite(value) else None
+
+
+def mount_message(mount: SensorMount) -> MountV1:
+    """MountV1 of one sensor's mounting state: the settings entry, the latest estimate, or estimation off."""
+    if mount.source == "settings" and mount.entry is not None:
+        tf = mount.entry.transform()  # [4, 4] canonical_from_sensor; ZYX angles of its rotation
+        return MountV1(
+            source="settings",
+            status="ok",
+            reason="",
+            applied=True,
+            height_m=_finite(tf[2, 3], 4),
+            roll_deg=_finite(np.degrees(np.arctan2(tf[2, 1], tf[2, 2])), 3),
+            pitch_deg=_finite(np.degrees(-np.arcsin(np.clip(tf[2, 0], -1.0, 1.0))), 3),
+            intensity_scale=1.0 / mount.entry.intensity_scale,
+            confidence=1.0,
+            num_clouds=0,
+            num_ground_points=0,
+        )
+    est = mount.estimate
+    if mount.source == "off" or est is None:
+        off = mount.source == "off"
+        return MountV1(
+            source=mount.source,
+            status="off" if off else "pending",
+            reason="mount estimation is off (--no-calibrate): clouds are taken as canonical"
+            if off
+            else "no cloud seen yet",
+            applied=False,
+            intensity_scale=1.0,
+            confidence=0.0,
+            num_clouds=0,
+            num_ground_points=0,
+        )
+    return MountV1(
+        source="estimated",
+        status=est.status,
+        reason=est.reason,
+        applied=est.ok,
+        height_m=_finite(est.height, 4),
+        roll_deg=_finite(np.degrees(est.roll), 3),
+        pitch_deg=_finite(np.degrees(est.pitch), 3),
+        intensity_scale=float(est.intensity_scale),
+        confidence=round(min(1.0, max(0.0, float(est.confidence))), 3),
+        num_clouds=int(est.num_clouds),
+        num_ground_points=int(est.num_ground_points),
+    )

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from schemas import DiagnosticV1, ErrorV1, HealthV1, ModelInfoV1, SensorStatsV1, WorkerState
+from schemas import DiagnosticV1, ErrorV1, HealthV1, ModelInfoV1, MountV1, SensorStatsV1, WorkerState
 
 if TYPE_CHECKING:
     from service.membership import Ownership
@@ -33,6 +33,7 @@ class _Counters:
     queued: int = 0
     in_flight: int = 0
     unconfigured: bool = False
+    mount: MountV1 | None = None
     last_seq: int | None = None
     last_stamp_ns: int | None = None
 
@@ -175,12 +176,13 @@ class Monitor:
                 self._sensors[sid].queued -= 1
                 self._sensors[sid].dropped += 1
 
-    def set_unconfigured(self, sensor_id: str, unconfigured: bool) -> None:
-        """Whether no per-sensor settings entry matched the sensor (its clouds are taken as canonical)."""
+    def set_mount(self, sensor_id: str, mount: MountV1) -> None:
+        """The sensor's mounting state; it is unconfigured (clouds taken as canonical) unless one is applied."""
         with self._lock:
             counters = self._sensors.get(sensor_id)
             if counters is not None:
-                counters.unconfigured = unconfigured
+                counters.mount = mount
+                counters.unconfigured = not mount.applied
 
     def abandon_in_flight(self) -> int:
         """The drain timed out: clouds still in the model are given up, counted as dropped; returns how many."""
@@ -235,6 +237,7 @@ class Monitor:
                     queue_depth=c.queued,
                     in_flight=c.in_flight,
                     unconfigured=c.unconfigured,
+                    mount=c.mount,
                     last_seq=c.last_seq,
                     last_stamp_ns=c.last_stamp_ns,
                 )

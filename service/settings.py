@@ -8,7 +8,8 @@ and the tools connecting there, multicast scouting off, the shipped ``cpu`` chec
 Per-sensor settings say how each sensor's cloud reaches the model's canonical frame (ground at z = 0):
 an optional 4 x 4 extrinsic ``canonical_from_sensor``, then a z offset (e.g. 1.73 m for KITTI's
 Velodyne), and an intensity scale to [0, 1] (e.g. 1/255). They match a sensor by id or by key expression;
-the first match wins, and an unmatched sensor uses the identity.
+the first match wins. An unmatched sensor's mount is estimated from its own clouds (service.mount) unless
+``calibrate`` is off, in which case it uses the identity.
 """
 
 from __future__ import annotations
@@ -196,6 +197,22 @@ class WorkerSettings(ZenohSettings):
         0.0, ge=0.0, description="Testing aid: sleep this long after each batch to emulate a slow model, ms."
     )
     sensors: tuple[SensorSettings, ...] = Field((), description="Per-sensor transforms, first match wins.")
+    calibrate: bool = Field(
+        True,
+        description="Estimate the mount (ground plane: height, roll, pitch; intensity scale) of every sensor no "
+        "sensors entry matches, from its own clouds, and apply it once ok (False: take its clouds as canonical).",
+    )
+    calibrate_max_points: int = Field(
+        30_000,
+        ge=1_000,
+        description="Clouds are decimated to at most this many points for the mount estimate.",
+    )
+    calibrate_period_s: float = Field(
+        1.0,
+        gt=0.0,
+        description="Once a sensor's estimate is ok (or its window is full), it is refined from one cloud per "
+        "this many seconds (to notice a moved sensor), s.",
+    )
     sharding: Literal["dynamic", "static"] = Field(
         "dynamic",
         description="Sensor ownership: 'dynamic' shares sensors among live workers (liveliness membership, "

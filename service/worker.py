@@ -30,11 +30,12 @@ import zenoh
 
 from schemas import DetectionsV1, ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
 from service.codec import CloudRejected, DecodedCloud, decode_cloud
-from service.convert import detections_message, model_info
+from service.convert import detections_message, model_info, mount_message
 from service.health import Monitor
 from service.inbox import LatestInbox, collect_batch
 from service.membership import Membership, Ownership, StaticOwnership, worker_from_key
-from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
+from service.mount import SensorMount, SensorMounts
+from service.predictor import Predictor, SensorTransform, load_predictor, model_points
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
 
@@ -83,7 +84,7 @@ class Worker:
         self._outbox: queue.Queue = queue.Queue()
         self._errors_pending = 0
         self._errors_lock = threading.Lock()
-        self._transforms: dict[str, SensorTransform] = {}
+        self._mounts = SensorMounts(settings, on_update=self._mount_updated)  # predictor thread only
         self._draining = threading.Event()
         # Held while a batch's results are published; once _abandoned is set (the drain timed out and its
         # in-flight clouds were counted as dropped) the predictor thread publishes nothing more.
@@ -341,6 +342,9 @@ class Worker:
         if tag in self._logged:
             return
         self._logged.add(tag)
+        self._log_line(line)
+
+    def _log_line(self, line: str) -> None:
         try:
             print(line, file=self._log, flush=True)
         except Exception:  # a closed or broken log never takes the worker down
@@ -404,27 +408,39 @@ class Worker:
             elif self._draining.is_set():
                 return
 
-    def _transform_for(self, sensor_id: str, key: str) -> SensorTransform:
-        """The sensor's transform (cached per key); a sensor no entry matches is flagged in health and log."""
-        tf = self._transforms.get(key)
-        if tf is None:
-            entry = self.settings.sensor_for(sensor_id, key)
-            tf = IDENTITY if entry is None else SensorTransform(entry.transform(), entry.intensity_scale)
-            self._transforms[key] = tf
-            self.monitor.set_unconfigured(sensor_id, entry is None)
-            if entry is None:
-                self._log_once(
-                    f"unconfigured:{sensor_id}",
-                    f"fsd-service: warning: sensor {sensor_id!r} ({key!r}) matches no --sensors entry: its clouds "
-                    "are taken as canonical (ground at z = 0, intensity in [0, 1]); boxes are likely wrong "
-                    'otherwise. Add e.g. {"sensor_id": "' + sensor_id + '", "z_offset": 1.73}.',
-                )
-        return tf
+    def _transform_for(self, sensor_id: str, item: _Inbound) -> SensorTransform:
+        """The sensor's transform into the canonical frame: its settings entry, else its mount estimate.
+
+        The cloud (still in the sensor frame) feeds the sensor's estimate first when a fit is due (service.mount).
+        """
+        cloud = item.cloud
+        return self._mounts.transform_for(sensor_id, item.key, cloud.points, cloud.msg.fields)
+
+    def _mount_updated(self, sensor_id: str, key: str, mount: SensorMount, changed: bool) -> None:
+        """Health gets every update of a sensor's mount; the log gets each change of its status once."""
+        self.monitor.set_mount(sensor_id, mount_message(mount))
+        if mount.source == "off":
+            self._log_once(
+                f"unconfigured:{sensor_id}",
+                f"fsd-service: warning: sensor {sensor_id!r} ({key!r}) matches no --sensors entry and mount "
+                "estimation is off (--no-calibrate): its clouds are taken as canonical (ground at z = 0, "
+                'intensity in [0, 1]); boxes are likely wrong otherwise. Add e.g. {"sensor_id": "'
+                + sensor_id
+                + '", "z_offset": 1.73}.',
+            )
+        elif mount.source == "estimated" and changed and mount.estimate is not None:
+            est = mount.estimate
+            level = "" if est.ok or est.status == "pending" else "warning: "
+            applied = " (applied)" if est.ok else ""
+            self._log_line(
+                f"fsd-service: {level}sensor {sensor_id!r} ({key!r}) has no --sensors entry; estimated "
+                f"{est.summary()}{applied}"
+            )
 
     def _run_batch(self, batch: list[tuple[str, _Inbound]]) -> None:
         started_ns = time.monotonic_ns()
         self.monitor.taken([sid for sid, _ in batch])
-        transforms = [self._transform_for(sid, item.key) for sid, item in batch]
+        transforms = [self._transform_for(sid, item) for sid, item in batch]
         clouds = [
             model_points(item.cloud.points, item.cloud.msg.fields, tf)
             for (_, item), tf in zip(batch, transforms, strict=True)

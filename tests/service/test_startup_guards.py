@@ -64,19 +64,31 @@ def test_static_and_dynamic_workers_on_one_input_key_are_refused(first: str, sec
         a.stop(5.0)
 
 
-def test_unconfigured_sensor_is_flagged_in_health_and_logged_once() -> None:
+@pytest.mark.parametrize("calibrate", [False, True])
+def test_unconfigured_sensor_is_flagged_in_health_and_logged_once(calibrate: bool) -> None:
+    """Off: flagged and warned once. On: a cloud with no ground is estimated, flagged, logged once per status."""
     sensors = [{"sensor_id": "kitti", "z_offset": 1.73}]
-    w = Worker(load_worker_settings(worker_id="u", sharding="static", sensors=sensors), log=io.StringIO())
+    settings = load_worker_settings(worker_id="u", sharding="static", sensors=sensors, calibrate=calibrate)
+    w = Worker(settings, log=io.StringIO())
     for sid in ("kitti", "raw", "raw"):
         _send(w, sid, _good(sid))
     assert _errors(w) == []
     for sid, item in w._inbox.take(8):
-        w._transform_for(sid, item.key)
-    w._transforms.clear()  # a later key of the same sensor must not log again
-    w._transform_for("raw", "lidar/raw/points")
-    assert (_stats(w, "kitti").unconfigured, _stats(w, "raw").unconfigured) == (False, True)
+        for _ in range(3):  # every cloud is fitted while the estimate is not ok: the status does not change
+            w._transform_for(sid, item)
+    kitti, raw = _stats(w, "kitti"), _stats(w, "raw")
+    assert (kitti.unconfigured, raw.unconfigured) == (False, True)
+    assert (kitti.mount.source, kitti.mount.status, kitti.mount.applied) == ("settings", "ok", True)
+    assert kitti.mount.height_m == 1.73 and kitti.mount.intensity_scale == 1.0
+    assert raw.mount.source == ("estimated" if calibrate else "off") and not raw.mount.applied
     log = w._log.getvalue()
-    assert log.count("warning: sensor 'raw'") == 1 and "kitti" not in log
+    assert "kitti" not in log
+    if calibrate:
+        assert (raw.mount.status, raw.mount.num_clouds) == ("no_ground", 3), raw.mount
+        assert log.count("sensor 'raw'") == 1 and "warning: sensor 'raw'" in log and "no ground" in log
+    else:
+        assert raw.mount.status == "off"
+        assert log.count("warning: sensor 'raw'") == 1 and "--no-calibrate" in log
 
 
 def test_max_bytes_flag_reaches_the_codec_limits(monkeypatch: pytest.MonkeyPatch) -> None:
