@@ -352,7 +352,7 @@ def decode_pointcloud2(
     if len(payload) > limits.max_bytes:
         raise _reject("limit", f"payload is {len(payload)} bytes", "data", f"bytes <= {limits.max_bytes}")
     try:
-        msg = typestore().deserialize_cdr(memoryview(payload), POINTCLOUD2)  # no copy of the data
+        msg: Any = typestore().deserialize_cdr(memoryview(payload), POINTCLOUD2)  # no copy of the data
     except Exception as exc:  # rosbags raises SerdeError, struct.error, IndexError, UnicodeDecodeError, ...
         raise CloudRejected("decode", f"not CDR of {POINTCLOUD2}: {type(exc).__name__}: {exc}") from None
 
