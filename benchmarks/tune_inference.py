@@ -77,7 +77,7 @@ def main() -> None:
         return row
 
     # 1. foreground thresholds: the best uniform scale for all classes, then coordinate descent (each class in
-    #    turn tries the other scales with the rest fixed). Classes interact: every group is scored for every
+    #    turn tries the neighbouring scales with the rest fixed). Classes interact: every group is scored for every
     #    class, so loose pedestrian groups on a car become car false positives.
     k = len(names)
     # sigmoid scores start at 0.25-0.3 and only go up; softmax probabilities start at 0.4-0.5 and go both ways
@@ -90,7 +90,10 @@ def main() -> None:
     ]
     best_row = max(uniform, key=lambda r: r["objective"])  # the first of equals, as a running best
     for c in range(k):
-        for scale in scales_tried:
+        # each class tries the neighbouring scales of its current one (both sides), the rest fixed
+        current = best_row["settings"]["fg_thresh_scale"]
+        at = scales_tried.index(current[c])
+        for scale in scales_tried[max(0, at - 1) : at + 2]:
             current = best_row["settings"]["fg_thresh_scale"]
             if current[c] == scale:
                 continue

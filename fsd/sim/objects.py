@@ -42,16 +42,17 @@ def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
 
 
 def car(rng: np.random.Generator) -> Model:
-    """Passenger car: lower body, glass cabin, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8."""
+    """Passenger car: lower body, glass cabin set back behind a hood, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8."""
     ln, w, h = rng.uniform(3.8, 5.2), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)
     paint = rng.uniform(0.05, 0.8)
     clear = rng.uniform(0.15, 0.3)
     r = rng.uniform(0.3, 0.36)
     over = rng.uniform(0.75, 1.05)
     body_top = clear + (h - clear) * rng.uniform(0.42, 0.6)
-    cab_len = ln * rng.uniform(0.45, 0.8)
-    cab_x1 = ln / 2 - ln * rng.uniform(0.1, 0.3)
-    cab_x0 = max(cab_x1 - cab_len, -ln / 2)
+    # the cabin sits behind the centre, as on real cars: a long hood in front, a short trunk (or none) behind,
+    # so the front can be told from the back (the heading's direction is learnable)
+    cab_x1 = ln / 2 - ln * rng.uniform(0.22, 0.32)  # windscreen base: the hood is 22-32% of the length
+    cab_x0 = -ln / 2 + ln * rng.uniform(0.03, 0.18)  # rear window: hatchback to saloon trunk
     cab_hw = w / 2 * rng.uniform(0.85, 0.95)
     parts = [
         _box(-ln / 2, ln / 2, -w / 2, w / 2, clear, body_top, paint),
@@ -94,14 +95,16 @@ def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
     def section(x0: float, x1: float) -> list[Part]:
         return [_box(x0, x1, -w / 2, w / 2, clear, belt, paint), _box(x0, x1, -w / 2, w / 2, belt, h, glass)]
 
+    # the windscreen reaches lower than the side windows: a glass front face down to 0.5-0.7 m (front vs back)
+    windscreen = _box(ln / 2 - 0.15, ln / 2, -w / 2, w / 2, rng.uniform(0.5, 0.7), h, glass)
     if not articulated:
-        parts = section(-ln / 2, ln / 2)
+        parts = section(-ln / 2, ln / 2 - 0.15) + [windscreen]
         parts += _wheels(rng, (ln / 2 - 2.5, -ln / 2 + 3.0), w, r, 0.15)
     else:
         joint = 1.0
         front = (ln - joint) * rng.uniform(0.5, 0.58)
         x_joint = ln / 2 - front
-        parts = section(x_joint, ln / 2) + section(-ln / 2, x_joint - joint)
+        parts = section(x_joint, ln / 2 - 0.15) + [windscreen] + section(-ln / 2, x_joint - joint)
         parts.append(
             _box(x_joint - joint, x_joint, -w / 2 + 0.1, w / 2 - 0.1, 0.5, h - 0.2, rng.uniform(0.05, 0.3))
         )
