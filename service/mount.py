@@ -116,6 +116,8 @@ class SensorMounts:
         first = mount is None
         if mount is None:
             mount = self._mounts[(sensor_id, key)] = self._new(sensor_id, key)
+            if self.on_update is not None:  # health knows the sensor's source before any fit (or failure)
+                self.on_update(sensor_id, key, mount, False)
         before = mount.status
         fitted = False
         cal = mount.calibrator

@@ -35,7 +35,7 @@ from service.health import Monitor
 from service.inbox import LatestInbox, collect_batch
 from service.membership import Membership, Ownership, StaticOwnership, worker_from_key
 from service.mount import SensorMount, SensorMounts
-from service.predictor import Predictor, SensorTransform, load_predictor, model_points
+from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
 
@@ -414,7 +414,18 @@ class Worker:
         The cloud (still in the sensor frame) feeds the sensor's estimate first when a fit is due (service.mount).
         """
         cloud = item.cloud
-        return self._mounts.transform_for(sensor_id, item.key, cloud.points, cloud.msg.fields)
+        try:
+            return self._mounts.transform_for(sensor_id, item.key, cloud.points, cloud.msg.fields)
+        except (
+            Exception
+        ) as exc:  # a failing estimate never stops serving: the cloud keeps the current transform
+            self._log_once(
+                f"mount-error:{sensor_id}",
+                f"fsd-service: warning: the mount estimate of sensor {sensor_id!r} failed "
+                f"({type(exc).__name__}: {exc}); its current transform is kept",
+            )
+            mount = self._mounts.get(sensor_id, item.key)
+            return IDENTITY if mount is None else mount.transform
 
     def _mount_updated(self, sensor_id: str, key: str, mount: SensorMount, changed: bool) -> None:
         """Health gets every update of a sensor's mount; the log gets each change of its status once."""

@@ -187,3 +187,24 @@ def test_shipped_detector_on_raw_kitti_with_the_estimate_matches_the_configured_
           f"score >= 0.3: {strong}")  # fmt: skip
     for a, b in counts:
         assert abs(a - b) <= 0.1 * a, counts
+
+
+def test_fits_every_cloud_until_ok_then_once_per_period(real_dir) -> None:
+    """In-process: decimation keeps the brightest point; an ok estimate is refitted once per period."""
+    from service.mount import SensorMounts, calibration_points
+    from service.settings import load_worker_settings
+
+    scans = [kitti_raw(real_dir, i) for i in range(3)]
+    nus = np.fromfile(real_dir / NUS, "<f4").reshape(-1, 5)
+    small = calibration_points(nus, (*XYZI, "ring"), 10_000)
+    assert len(small) <= 10_001 and small[:, 3].max() == nus[:, 3].max() and small.shape[1] == 4
+    updates = []
+    mounts = SensorMounts(load_worker_settings(worker_id="t"), lambda *a: updates.append(a[2:]))
+    for k, t in enumerate([0.0, 0.1, 0.2, 0.5, 1.3]):
+        tf = mounts.transform_for("k", "lidar/k/points", scans[k % 3], XYZI, now_s=t)
+        assert tf.is_identity == (k < 2)
+    m = mounts.get("k", "lidar/k/points")
+    assert m is not None and m.fitted == 4 and m.estimate.ok  # 0.5 s: within the 1 s period, not refitted
+    assert [changed for _, changed in updates] == [False, True, False, True, False]  # pending, ok once each
+    np.testing.assert_allclose(tf.canonical_from_sensor, m.estimate.canonical_from_sensor)
+    assert tf.intensity_scale == 1.0

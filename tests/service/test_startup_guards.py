@@ -91,6 +91,28 @@ def test_unconfigured_sensor_is_flagged_in_health_and_logged_once(calibrate: boo
         assert log.count("warning: sensor 'raw'") == 1 and "--no-calibrate" in log
 
 
+def test_a_failing_mount_estimate_keeps_serving(monkeypatch: pytest.MonkeyPatch) -> None:
+    from fsd.data.calibrate import MountCalibrator
+
+    def broken(self, points):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(MountCalibrator, "update", broken)
+    w = Worker(load_worker_settings(worker_id="f", sharding="static"), log=io.StringIO())
+    _send(w, "raw", _good("raw"))
+    ((sid, item),) = w._inbox.take(8)
+    for _ in range(2):
+        assert w._transform_for(sid, item).is_identity
+    raw = _stats(w, "raw")
+    assert raw.unconfigured and (raw.mount.source, raw.mount.status, raw.mount.applied) == (
+        "estimated",
+        "pending",
+        False,
+    )
+    log = w._log.getvalue()
+    assert log.count("mount estimate of sensor 'raw' failed (RuntimeError: boom)") == 1, log
+
+
 def test_max_bytes_flag_reaches_the_codec_limits(monkeypatch: pytest.MonkeyPatch) -> None:
     import service.worker
 
