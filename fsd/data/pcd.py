@@ -4,15 +4,19 @@ A PCD file is a text header (``VERSION``, ``FIELDS``, ``SIZE``, ``TYPE``, ``COUN
 ``HEIGHT``, ``VIEWPOINT``, ``POINTS``, ``DATA``) followed by the data: whitespace-separated rows (ascii),
 packed little-endian records (binary), or, for ``binary_compressed``, two uint32 sizes (compressed,
 uncompressed) and an LZF stream that expands to one contiguous block per field (all points' values of
-field 1, then field 2, ...). The LZF codec here is pure Python: on a 115k-point KITTI scan (1.8 MB)
-decoding takes about 0.2 s and encoding about 0.6 s, fine for files, too slow for a live driver feed.
+field 1, then field 2, ...). Our header parser validates (and names the file and field in every
+error); ``pypcd4`` decodes the binary and binary_compressed data (C LZF: a 120k-point cloud reads in a
+few ms). The ascii data stays ours: pypcd4 splits rows on single spaces only and rejects the tabs,
+repeated and trailing spaces that other writers emit.
 """
 
 from __future__ import annotations
 
+import io
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -109,6 +113,60 @@ def _parse_header(path: Path, blob: bytes) -> tuple[PcdHeader, int]:
     return PcdHeader(fields, sizes, types, counts, width, height, points, data), pos
 
 
+class _Chain(io.RawIOBase):
+    """A read-only, seekable stream over byte buffers back to back (a header, then a file's data)."""
+
+    def __init__(self, *parts: bytes | memoryview) -> None:
+        self._parts = [memoryview(p).cast("B") for p in parts]
+        self._size = sum(len(p) for p in self._parts)
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        self._pos = min(max(base + offset, 0), self._size)
+        return self._pos
+
+    def readinto(self, buf: Any) -> int:
+        pos = self._pos
+        for part in self._parts:
+            if pos < len(part):
+                n = min(len(buf), len(part) - pos)
+                buf[:n] = part[pos : pos + n]
+                self._pos += n
+                return n
+            pos -= len(part)
+        return 0
+
+
+def _pypcd4_records(path: Path, hdr: PcdHeader, body: bytes | memoryview) -> np.ndarray:
+    """Binary / binary_compressed data decoded by ``pypcd4``: a structured array [N] of one field per column.
+
+    pypcd4 gets a canonical header made from ours (fields renamed f0, f1, ...), so what it cannot parse
+    itself (no COUNT line, extra header lines, repeated or ``_`` names) still reads the same.
+    """
+    from pypcd4 import MetaData, PointCloud
+
+    meta = MetaData.model_validate(
+        {"fields": tuple(f"f{i}" for i in range(len(hdr.fields))), "size": hdr.sizes, "type": hdr.types,
+         "count": hdr.counts, "points": hdr.points, "width": hdr.width, "height": hdr.height, "data": hdr.data}
+    )  # fmt: skip
+    stream = io.BufferedReader(_Chain(meta.compose_header().encode("ascii"), body))  # no copy of body
+    try:
+        cloud = PointCloud.from_fileobj(stream)  # type: ignore[arg-type]
+    except (ValueError, RuntimeError) as exc:
+        raise ValueError(f"{path}: PCD {hdr.data} data could not be decoded ({exc})") from exc
+    return np.atleast_1d(cloud.pc_data)
+
+
 def read_pcd(path: Path) -> tuple[np.ndarray, list[str]]:
     """Read a PCD file -> (values [N, F] float64, column names [F]); organised clouds are flattened.
 
@@ -121,10 +179,10 @@ def read_pcd(path: Path) -> tuple[np.ndarray, list[str]]:
     hdr, start = _parse_header(path, blob)
     names = hdr.column_names()
     ncols = len(names)
-    body = blob[start:]
+    body = memoryview(blob)[start:]
     if hdr.data == "ascii":
         try:
-            values = np.array(body.split(), dtype=np.float64)
+            values = np.array(body.tobytes().split(), dtype=np.float64)
         except ValueError as exc:
             raise ValueError(f"{path}: non-numeric value in PCD ascii data ({exc})") from exc
         if values.size != hdr.points * ncols:
@@ -135,37 +193,30 @@ def read_pcd(path: Path) -> tuple[np.ndarray, list[str]]:
         for col, fi in enumerate(hdr.column_fields()):  # float32 fields hold float32 values, as in binary
             if (hdr.types[fi], hdr.sizes[fi]) == ("F", 4):
                 table[:, col] = table[:, col].astype(np.float32)
-    elif hdr.data == "binary":
-        rec = hdr.record_dtype()
-        if len(body) < hdr.points * rec.itemsize:
+    else:  # binary, binary_compressed: pypcd4 decodes (its LZF is C)
+        if hdr.data == "binary" and len(body) < hdr.points * hdr.record_dtype().itemsize:
             raise ValueError(
-                f"{path}: PCD binary data has {len(body)} bytes, header promises {hdr.points} x {rec.itemsize}"
+                f"{path}: PCD binary data has {len(body)} bytes, header promises "
+                f"{hdr.points} x {hdr.record_dtype().itemsize}"
             )
-        arr = np.frombuffer(body, dtype=rec, count=hdr.points)
-        assert rec.names is not None  # record_dtype() is a structured dtype
-        table = np.concatenate([arr[f].astype(np.float64) for f in rec.names], axis=1).reshape(
-            hdr.points, ncols
-        )
-    else:
-        if len(body) < 8:
-            raise ValueError(f"{path}: PCD binary_compressed data lacks its two size words")
-        comp_size, raw_size = struct.unpack("<II", body[:8])
-        if len(body) - 8 < comp_size:
-            raise ValueError(
-                f"{path}: PCD binary_compressed stream is {len(body) - 8} bytes, header says {comp_size}"
-            )
-        raw = lzf_decompress(body[8 : 8 + comp_size], raw_size)
-        cols = []
-        pos = 0
-        for t, s, c in zip(hdr.types, hdr.sizes, hdr.counts, strict=True):
-            nbytes = hdr.points * s * c
-            if pos + nbytes > len(raw):
+        if hdr.data == "binary_compressed" and hdr.points:
+            if len(body) < 8:
+                raise ValueError(f"{path}: PCD binary_compressed data lacks its two size words")
+            comp_size, raw_size = struct.unpack_from("<II", body)
+            if len(body) - 8 < comp_size:
+                raise ValueError(
+                    f"{path}: PCD binary_compressed stream is {len(body) - 8} bytes, header says {comp_size}"
+                )
+            if raw_size < hdr.points * hdr.record_dtype().itemsize:
                 raise ValueError(f"{path}: PCD binary_compressed data is shorter than its fields need")
-            block = np.frombuffer(raw, dtype=_TYPE_CODES[(t, s)], count=hdr.points * c, offset=pos)
-            cols.append(block.reshape(hdr.points, c).astype(np.float64))
-            pos += nbytes
-        table = np.concatenate(cols, axis=1) if cols else np.zeros((hdr.points, 0))
+        records = _pypcd4_records(path, hdr, body)  # [N] structured, one field per column
+        assert records.dtype.names is not None
+        table = np.empty((hdr.points, ncols), np.float64)  # [N, F]
+        for col, name in enumerate(records.dtype.names):
+            table[:, col] = records[name]
     keep = [col for col, fi in enumerate(hdr.column_fields()) if hdr.fields[fi] != "_"]
+    if len(keep) == ncols:
+        return table, names
     return np.ascontiguousarray(table[:, keep]), [names[i] for i in keep]
 
 
@@ -175,7 +226,7 @@ def write_pcd(
     """Write points [N, F] (one numeric dtype) as a PCD v0.7 file: ascii, binary or binary_compressed.
 
     Columns keep the array's dtype (float32 -> F 4, float64 -> F 8, intN/uintN -> I/U); WIDTH = N,
-    HEIGHT = 1. ``compressed`` (implies binary) uses the pure-Python LZF encoder.
+    HEIGHT = 1. ``compressed`` (implies binary) uses the C LZF encoder.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != len(fields):
@@ -233,86 +284,31 @@ def read_pcd_frame(
     return points_to_frame(values, Path(path).stem, columns, intensity_scale, ground_z_offset)
 
 
-# --- LZF (liblzf stream format) ------------------------------------------------------------------------
+# --- LZF (liblzf stream format, C codec of python-neo-lzf, pypcd4's dependency) ------------------------
 
 
 def lzf_decompress(data: bytes, out_size: int) -> bytes:
     """Expand an LZF stream to exactly ``out_size`` bytes (ValueError on a corrupt stream)."""
-    out = bytearray(out_size)
-    i = o = 0
-    n = len(data)
-    while i < n:
-        ctrl = data[i]
-        i += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            run = ctrl + 1
-            if i + run > n or o + run > out_size:
-                raise ValueError("corrupt LZF stream: literal run overflows")
-            out[o : o + run] = data[i : i + run]
-            i += run
-            o += run
-            continue
-        length = ctrl >> 5
-        if length == 7:
-            if i >= n:
-                raise ValueError("corrupt LZF stream: truncated back-reference")
-            length += data[i]
-            i += 1
-        if i >= n:
-            raise ValueError("corrupt LZF stream: truncated back-reference")
-        ref = o - ((ctrl & 0x1F) << 8) - 1 - data[i]
-        i += 1
-        length += 2
-        if ref < 0 or o + length > out_size:
-            raise ValueError("corrupt LZF stream: back-reference outside the output")
-        if o - ref >= length:
-            out[o : o + length] = out[ref : ref + length]
-        else:  # overlapping copy repeats the last (o - ref) bytes
-            for k in range(length):
-                out[o + k] = out[ref + k]
-        o += length
-    if o != out_size:
-        raise ValueError(f"corrupt LZF stream: expanded to {o} bytes, expected {out_size}")
-    return bytes(out)
+    import lzf
+
+    if out_size == 0:
+        if data:
+            raise ValueError("corrupt LZF stream: data for an empty output")
+        return b""
+    try:
+        out = lzf.decompress(bytes(data), out_size)
+    except ValueError as exc:
+        raise ValueError(f"corrupt LZF stream: {exc}") from exc
+    if out is None or len(out) != out_size:
+        raise ValueError(f"corrupt LZF stream: does not expand to {out_size} bytes")
+    return out
 
 
 def lzf_compress(data: bytes) -> bytes:
-    """Greedy LZF encoder (3-byte hash matches, 8 KiB window, matches up to 264 bytes)."""
-    out = bytearray()
-    lit = bytearray()
-    table: dict[bytes, int] = {}
-    n = len(data)
-    i = 0
+    """LZF stream of ``data``; data that does not shrink is stored as literal runs (always decodable)."""
+    import lzf
 
-    def flush() -> None:
-        for k in range(0, len(lit), 32):
-            chunk = lit[k : k + 32]
-            out.append(len(chunk) - 1)
-            out.extend(chunk)
-        lit.clear()
-
-    while i < n:
-        if i + 2 < n:
-            key = data[i : i + 3]
-            ref = table.get(key)
-            table[key] = i
-            if ref is not None and i - ref - 1 < 8192:
-                length = 3
-                limit = min(264, n - i)
-                while length < limit and data[ref + length] == data[i + length]:
-                    length += 1
-                flush()
-                off = i - ref - 1
-                code = length - 2
-                if code < 7:
-                    out.append((code << 5) | (off >> 8))
-                else:
-                    out.append((7 << 5) | (off >> 8))
-                    out.append(code - 7)
-                out.append(off & 0xFF)
-                i += length
-                continue
-        lit.append(data[i])
-        i += 1
-    flush()
-    return bytes(out)
+    out = lzf.compress(bytes(data)) if data else b""
+    if out is None:  # incompressible: literal runs of up to 32 bytes, each behind its length - 1
+        out = b"".join(bytes([len(data[k : k + 32]) - 1]) + data[k : k + 32] for k in range(0, len(data), 32))
+    return out

@@ -1,4 +1,5 @@
-"""PCD reader/writer: ascii, binary and binary_compressed round trips, driver-style headers, bad headers."""
+"""PCD reader/writer: ascii, binary and binary_compressed round trips, driver-style headers, bad headers,
+pypcd4 as the binary decoder (real KITTI scan bit-identical, headers pypcd4 cannot parse alone)."""
 
 from __future__ import annotations
 
@@ -147,3 +148,57 @@ def test_truncated_binary_and_missing_xyz(tmp_path):
         read_pcd(tmp_path / "missing.pcd")
     with pytest.raises(ValueError, match="points must be"):
         write_pcd(path, _cloud(3), ["x", "y"])
+
+
+# --- pypcd4 decodes binary / binary_compressed: same arrays as the source scan, cases it cannot parse alone ---
+
+
+@pytest.mark.parametrize("mode", ["ascii", "binary", "binary_compressed"])
+def test_kitti_scan_as_pcd_reads_back_exactly(tmp_path, real_dir, mode):
+    """A real KITTI scan written as PCD (by us and by pypcd4) reads back bit-identical, float64."""
+    from pypcd4 import Encoding, PointCloud
+
+    scan = np.fromfile(real_dir / "kitti" / "training" / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    ours, theirs = tmp_path / "ours.pcd", tmp_path / "theirs.pcd"
+    write_pcd(ours, scan, FIELDS, binary=mode != "ascii", compressed=mode == "binary_compressed")
+    PointCloud.from_points(scan, FIELDS, [np.float32] * 4).save(theirs, encoding=Encoding(mode))
+    for path in (ours, theirs):
+        values, names = read_pcd(path)
+        assert names == FIELDS and values.dtype == np.float64
+        np.testing.assert_array_equal(values, scan.astype(np.float64))
+    if mode != "ascii":  # pypcd4's own view of our file agrees
+        np.testing.assert_array_equal(PointCloud.from_path(ours).numpy(), scan)
+
+
+def test_binary_without_count_line_and_repeated_padding(tmp_path):
+    """pypcd4 alone rejects a header without COUNT and repeated names; our canonical header handles both."""
+    rec = np.dtype([("x", "<f4"), ("p0", "u1"), ("y", "<f4"), ("p1", "u1"), ("z", "<f4")])
+    arr = np.zeros(3, rec)
+    arr["x"], arr["y"], arr["z"] = [1, 2, 3], [4, 5, 6], [7, 8, 9]
+    header = (
+        b"VERSION 0.7\nFIELDS x _ y _ z\nSIZE 4 1 4 1 4\nTYPE F U F U F\nWIDTH 3\nHEIGHT 1\nDATA binary\n"
+    )
+    path = tmp_path / "nocount.pcd"
+    path.write_bytes(header + arr.tobytes())
+    values, names = read_pcd(path)
+    assert names == ["x", "y", "z"]
+    np.testing.assert_array_equal(values, [[1, 4, 7], [2, 5, 8], [3, 6, 9]])
+
+
+def test_corrupt_compressed_stream_names_the_file(tmp_path):
+    path = tmp_path / "corrupt.pcd"
+    write_pcd(path, _cloud(50), FIELDS, compressed=True)
+    blob = bytearray(path.read_bytes())
+    start = blob.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") + 8
+    blob[start : start + 4] = b"\xff\xff\xff\xff"  # back-references before the start of the output
+    path.write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="corrupt.pcd.*could not be decoded"):
+        read_pcd(path)
+
+
+def test_incompressible_data_round_trips_as_literals(tmp_path):
+    data = np.random.default_rng(5).integers(0, 256, 3000, dtype=np.uint8).tobytes()
+    assert lzf_decompress(lzf_compress(data), len(data)) == data
+    pts = np.random.default_rng(6).integers(0, 2**31, (40, 4)).astype(np.int32)
+    write_pcd(tmp_path / "i.pcd", pts, FIELDS, compressed=True)
+    np.testing.assert_array_equal(read_pcd(tmp_path / "i.pcd")[0], pts)
