@@ -19,8 +19,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
-from service.settings import StartupError, load_client_settings
+from service.settings import ClientSettings, StartupError, load_client_settings
 from service.tools import OutputListener, format_detections, publish_clouds, query_health, sim_frames
 from service.transport import open_session
 
@@ -100,10 +101,10 @@ def run_demo(
             deadline = time.monotonic() + ready_timeout_s
             while True:
                 replies = query_health(session, worker_id, 1.0)
-                if any(r.state == "ready" for r in replies):
-                    summary.model = (
-                        f"{replies[0].model.name} {replies[0].model.version} ({replies[0].model.preset})"
-                    )
+                ready = next((r for r in replies if r.state == "ready"), None)
+                if ready is not None:
+                    info = ready.model
+                    summary.model = "?" if info is None else f"{info.name} {info.version} ({info.preset})"
                     break
                 if worker.poll() is not None or time.monotonic() > deadline:
                     raise StartupError(f"the worker did not become ready (exit code {worker.poll()})")
@@ -112,7 +113,7 @@ def run_demo(
                 file=log,
             )
             stop = threading.Event()
-            report = {}
+            report: dict[str, dict[str, int]] = {}
             pub = threading.Thread(
                 target=lambda: report.update(
                     sent=publish_clouds(
@@ -177,11 +178,11 @@ def _settled(health, sent: int) -> bool:
 class _open_when_listening:
     """Context manager: wait until the worker's port accepts TCP, then open the client session."""
 
-    def __init__(self, settings, worker: subprocess.Popen, port: int, timeout_s: float):
+    def __init__(self, settings: ClientSettings, worker: subprocess.Popen, port: int, timeout_s: float):
         self.settings, self.worker, self.port, self.timeout_s = settings, worker, port, timeout_s
-        self.session = None
+        self.session: zenoh.Session | None = None
 
-    def __enter__(self):
+    def __enter__(self) -> zenoh.Session:
         deadline = time.monotonic() + self.timeout_s
         while True:
             if self.worker.poll() is not None:
@@ -197,4 +198,6 @@ class _open_when_listening:
         return self.session
 
     def __exit__(self, *exc) -> None:
-        self.session.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None

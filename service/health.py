@@ -14,7 +14,16 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from schemas import DiagnosticV1, ErrorV1, HealthV1, ModelInfoV1, MountV1, SensorStatsV1, WorkerState
+from schemas import (
+    DiagnosticLevel,
+    DiagnosticV1,
+    ErrorV1,
+    HealthV1,
+    ModelInfoV1,
+    MountV1,
+    SensorStatsV1,
+    WorkerState,
+)
 
 if TYPE_CHECKING:
     from service.membership import Ownership
@@ -66,18 +75,24 @@ class ProcessingDiagnostic:
     def report(self, now_ns: int | None = None) -> DiagnosticV1:
         """The diagnostic now."""
         now_ns = time.monotonic_ns() if now_ns is None else now_ns
-        base = {"last_processing_ms": self.last_ms, "warn_threshold_ms": self.warn_ms}
-        base["error_after_ms"] = self.error_after_ms
         if self.failure is not None:
-            return DiagnosticV1(level="error", message=f"inference failed: {self.failure}", **base)
+            return self._diagnostic("error", f"inference failed: {self.failure}")
         if self._over_since_ns is None or self.last_ms is None:
-            return DiagnosticV1(level="ok", message="processing time within limit", **base)
+            return self._diagnostic("ok", "processing time within limit")
         over_ms = (now_ns - self._over_since_ns) / 1e6
         if over_ms > self.error_after_ms:
             text = f"processing over {self.warn_ms:g} ms for {over_ms:.0f} ms (> {self.error_after_ms:g} ms)"
-            return DiagnosticV1(level="error", message=text, **base)
-        text = f"last processing {self.last_ms:.1f} ms > {self.warn_ms:g} ms"
-        return DiagnosticV1(level="warn", message=text, **base)
+            return self._diagnostic("error", text)
+        return self._diagnostic("warn", f"last processing {self.last_ms:.1f} ms > {self.warn_ms:g} ms")
+
+    def _diagnostic(self, level: DiagnosticLevel, message: str) -> DiagnosticV1:
+        return DiagnosticV1(
+            level=level,
+            message=message,
+            last_processing_ms=self.last_ms,
+            warn_threshold_ms=self.warn_ms,
+            error_after_ms=self.error_after_ms,
+        )
 
 
 class Monitor:

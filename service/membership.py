@@ -135,7 +135,10 @@ class Membership:
         members, cache = self._state
         owner = cache.get(sensor_id)
         if owner is None:
-            owner = cache[sensor_id] = rendezvous_owner(sensor_id, members)  # same value if two threads race
+            owner = rendezvous_owner(sensor_id, members)
+            if owner is None:  # never: this worker stays a member until it stops (see remove)
+                raise RuntimeError(f"membership of {self.worker_id!r} is empty; it should always hold itself")
+            cache[sensor_id] = owner  # same value if two threads race
         return owner
 
     def owns(self, sensor_id: str) -> bool:

@@ -99,6 +99,8 @@ class SensorSettings(BaseModel):
         """Whether this entry applies to a cloud from sensor_id that arrived on key."""
         if self.sensor_id is not None:
             return self.sensor_id == sensor_id
+        if self.key is None:  # never: _check requires exactly one of sensor_id and key
+            raise ValueError("a sensor entry needs exactly one of 'sensor_id' or 'key'")
         import zenoh
 
         return zenoh.KeyExpr(self.key).intersects(zenoh.KeyExpr(key))

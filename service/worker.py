@@ -93,11 +93,11 @@ class Worker:
         self._ready = threading.Event()
         self._startup_error: BaseException | None = None
         self._session: zenoh.Session | None = None
-        self._subscriber = None
-        self._queryable = None
-        self._token = None
-        self._role_token = None
-        self._liveliness_sub = None
+        self._subscriber: zenoh.Subscriber | None = None
+        self._queryable: zenoh.Queryable | None = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._role_token: zenoh.LivelinessToken | None = None
+        self._liveliness_sub: zenoh.Subscriber | None = None
         self._threads: list[threading.Thread] = []
         self.ownership: Ownership
         if settings.sharding == "static":
@@ -116,17 +116,17 @@ class Worker:
         Raises StartupError when the session, the model or the warm-up fails.
         """
         s = self.settings
-        self._session = open_session(s)
+        session = self._session = open_session(s)
         try:
             self._claim_input_key()
         except StartupError:
             self._close()
             raise
-        self._pub_det = self._session.declare_publisher(s.detections_key, **self._small_qos())
-        self._pub_lat = self._session.declare_publisher(s.latency_key, **self._small_qos())
-        self._pub_health = self._session.declare_publisher(s.health_key, **self._small_qos())
-        self._pub_err = self._session.declare_publisher(s.errors_key, **self._small_qos())
-        self._queryable = self._session.declare_queryable(self.health_query_key, self._on_query)
+        self._pub_det = session.declare_publisher(s.detections_key, **self._small_qos())
+        self._pub_lat = session.declare_publisher(s.latency_key, **self._small_qos())
+        self._pub_health = session.declare_publisher(s.health_key, **self._small_qos())
+        self._pub_err = session.declare_publisher(s.errors_key, **self._small_qos())
+        self._queryable = session.declare_queryable(self.health_query_key, self._on_query)
         self._threads = [
             threading.Thread(target=self._outbox_loop, name="fsd-outbox", daemon=True),
             threading.Thread(target=self._predictor_loop, name="fsd-predictor", daemon=True),
@@ -141,9 +141,9 @@ class Worker:
         # Intake starts only once the model is warm: no cloud waits behind the model load.
         if isinstance(self.ownership, Membership):
             self._join_pool(self.ownership)
-        self._subscriber = self._session.declare_subscriber(s.input_key, self._on_cloud)
+        self._subscriber = session.declare_subscriber(s.input_key, self._on_cloud)
         if isinstance(self.ownership, Membership):
-            self._token = self._session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
+            self._token = session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
         self.monitor.set_state("ready")
         self._outbox.put(("health", None))
 
@@ -160,7 +160,8 @@ class Worker:
         digest = hashlib.blake2b(s.input_key.encode(), digest_size=8).hexdigest()
         other = "static" if s.sharding == "dynamic" else "dynamic"
         found = []
-        for reply in self._session.liveliness().get(f"{_SHARDING_KEY}/{digest}/{other}/*", timeout=timeout_s):
+        liveliness = self._open_session().liveliness()
+        for reply in liveliness.get(f"{_SHARDING_KEY}/{digest}/{other}/*", timeout=timeout_s):
             if reply.ok is not None:
                 found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         if found:
@@ -169,9 +170,7 @@ class Worker:
                 "on the same key would process the same sensors again. Give static and dynamic workers disjoint "
                 "input keys (docs/SCALING.md)."
             )
-        self._role_token = self._session.liveliness().declare_token(
-            f"{_SHARDING_KEY}/{digest}/{s.sharding}/{s.worker_id}"
-        )
+        self._role_token = liveliness.declare_token(f"{_SHARDING_KEY}/{digest}/{s.sharding}/{s.worker_id}")
 
     def _join_pool(self, membership: Membership, timeout_s: float = 2.0) -> None:
         """Watch the pool's tokens (history subscriber), then list the live ones once before intake starts.
@@ -180,17 +179,24 @@ class Worker:
         against the full member set (otherwise a joining worker would briefly think it owns everything).
         """
         pattern = f"{self.settings.membership_key}/*"
-        self._liveliness_sub = self._session.liveliness().declare_subscriber(
-            pattern, membership.on_sample, history=True
-        )
+        liveliness = self._open_session().liveliness()
+        self._liveliness_sub = liveliness.declare_subscriber(pattern, membership.on_sample, history=True)
         since_ns = time.monotonic_ns()
         found = []
-        for reply in self._session.liveliness().get(pattern, timeout=timeout_s):
+        for reply in liveliness.get(pattern, timeout=timeout_s):
             if reply.ok is not None:
                 member = worker_from_key(self.settings.membership_key, str(reply.ok.key_expr))
                 if member is not None:
                     found.append(member)
         membership.seed(found, since_ns)
+
+    def _open_session(self) -> zenoh.Session:
+        """The worker's session; RuntimeError when start() has not opened it (or stop() closed it)."""
+        if self._session is None:
+            raise RuntimeError(
+                f"worker {self.settings.worker_id!r} has no open zenoh session: call start() first"
+            )
+        return self._session
 
     @property
     def health_query_key(self) -> str:
@@ -456,8 +462,11 @@ class Worker:
             model_points(item.cloud.points, item.cloud.msg.fields, tf)
             for (_, item), tf in zip(batch, transforms, strict=True)
         ]
+        predictor, model = self._predictor, self.monitor.model
+        if predictor is None or model is None:  # never: both are set before the loop takes its first batch
+            raise RuntimeError("a batch reached the model before the predictor was loaded")
         try:
-            results = self._predictor.predict(clouds, transforms)
+            results = predictor.predict(clouds, transforms)
         except Exception as exc:  # the worker keeps serving; each cloud of the batch gets an ErrorV1
             self.monitor.batch_failed(f"{type(exc).__name__}: {exc}")
             with self._publish_lock:
@@ -466,7 +475,6 @@ class Worker:
             return
         infer_ms = (time.monotonic_ns() - started_ns) / 1e6
         self.monitor.batch_done(infer_ms)
-        model = self.monitor.model
         with self._publish_lock:
             if self._abandoned:  # the drain timed out meanwhile: these clouds were counted as dropped
                 return
@@ -592,8 +600,9 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         )
         worker.start()
         info = worker.monitor.model
+        what = "model unknown" if info is None else f"{info.name} {info.version} on {info.device}"
         print(
-            f"fsd-service: ready: {info.name} {info.version} on {info.device}; listening on {settings.listen}, "
+            f"fsd-service: ready: {what}; listening on {settings.listen}, "
             f"clouds from {settings.input_key!r}; health at {worker.health_query_key!r}; "
             f"{_sharding_line(worker.ownership)}",
             file=log,
