@@ -13,6 +13,7 @@ A batch is the concatenation of its clouds plus ``batch_idx [N]`` int64.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,72 @@ def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+#: What a user may give as score thresholds: one value, values in class order, or a class -> value map.
+ScoreThreshSpec = float | str | Sequence[float] | Mapping[str, float]
+
+
+def score_thresholds(spec: ScoreThreshSpec, class_names: Sequence[str] = CLASS_NAMES) -> tuple[float, ...]:
+    """Per-class minimum scores [K] in class order, from a user's spec (the CLI's and the service's).
+
+    Accepted: one value for every class (``0.3``, ``"0.3"``); an Autoware-style list in class order
+    (``"0.4,0.3,0.3,0.3,0.3"`` or ``[0.4, 0.3, ...]``, exactly K values); a ``class:value`` map
+    (``"car:0.4,pedestrian:0.3"`` or ``{"car": 0.4}``) where unnamed classes get 0, or the one bare value
+    the map may also hold (``"0.2,car:0.4"``). Values are in [0, 1]; a ValueError names the bad entry.
+    """
+    names = tuple(class_names)
+    k = len(names)
+
+    def value(text: object, what: str) -> float:
+        try:
+            v = float(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise ValueError(f"score threshold {what}: {text!r} is not a number") from None
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"score threshold {what}: {v} is outside [0, 1]")
+        return v
+
+    entries: list[tuple[str | None, object]] = []  # (class or None for the default, value)
+    in_order: list[object] | None = None  # values in class order
+    if isinstance(spec, Mapping):
+        entries = [(str(c), v) for c, v in spec.items()]
+    elif isinstance(spec, (int, float)):
+        return (value(spec, "for all classes"),) * k
+    elif isinstance(spec, str):
+        parts = [p.strip() for p in spec.replace(";", ",").split(",") if p.strip()]
+        if not parts:
+            raise ValueError("score threshold: empty value (give 0.3, a list in class order, or car:0.4,...)")
+        if len(parts) == 1 and ":" not in parts[0]:
+            return (value(parts[0], "for all classes"),) * k
+        if any(":" in p for p in parts):
+            entries = [
+                (c.strip(), v) if sep else (None, c) for c, sep, v in (p.partition(":") for p in parts)
+            ]
+        else:
+            in_order = list(parts)
+    else:
+        in_order = list(spec)
+    if in_order is not None:
+        if len(in_order) != k:
+            raise ValueError(
+                f"score thresholds: {len(in_order)} values for {k} classes; give one per class in the order "
+                f"{', '.join(names)}, or a class:value map"
+            )
+        return tuple(value(v, f"for {c}") for c, v in zip(names, in_order, strict=True))
+    defaults = [v for c, v in entries if c is None]
+    if len(defaults) > 1:
+        raise ValueError(
+            f"score thresholds: {len(defaults)} values without a class; at most one (the default)"
+        )
+    out = [value(defaults[0], "default") if defaults else 0.0] * k
+    for c, v in entries:
+        if c is None:
+            continue
+        if c not in names:
+            raise ValueError(f"score threshold for {c!r}: no such class; classes are {', '.join(names)}")
+        out[names.index(c)] = value(v, f"for {c}")
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class Detections:
     """Detections for one cloud: boxes [M, 7] float32, scores [M] float32, labels [M] int64."""
@@ -87,6 +154,13 @@ class Detections:
     def transformed(self, transform: np.ndarray) -> Detections:
         """The same detections with boxes moved by a 4 x 4 rigid transform."""
         return Detections(transform_boxes(self.boxes, transform), self.scores, self.labels, self.class_names)
+
+    def above(self, thresholds: Sequence[float]) -> Detections:
+        """The detections whose score is at least their class's threshold (thresholds [K], class order)."""
+        if len(thresholds) != len(self.class_names):
+            raise ValueError(f"{len(thresholds)} score thresholds for {len(self.class_names)} classes")
+        keep = self.scores >= np.asarray(thresholds, np.float32)[self.labels]  # [M]
+        return Detections(self.boxes[keep], self.scores[keep], self.labels[keep], self.class_names)
 
     @staticmethod
     def empty(class_names: tuple[str, ...] = CLASS_NAMES) -> Detections:
