@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -44,14 +45,36 @@ def build_parser() -> argparse.ArgumentParser:
         "--variant", default=None, choices=["nogc"], help="inference-time ablation of a full checkpoint"
     )
 
-    de = sub.add_parser("detect", help="detect objects in one point-cloud file")
-    de.add_argument("--input", required=True)
+    de = sub.add_parser(
+        "detect",
+        help="detect objects in point-cloud files",
+        description="Exit status: 0 ok; 1 some files of a many-file run failed; 141 stdout closed early "
+        "(| head): output stops quietly, as cat's would.",
+    )
+    de.add_argument(
+        "--input",
+        required=True,
+        nargs="+",
+        help="file(s), folder(s) (their .bin/.pcd/.npy/.feather files) or quoted glob(s) ('scans/*.pcd'); "
+        "a folder, a glob or several inputs make a many-file run (--json: JSON Lines, one object per file)",
+    )
     de.add_argument("--format", default=None, help="kitti, av2, nuscenes, pcd, npy, bin (default: infer)")
     de.add_argument("--checkpoint", default="cpu")
     de.add_argument("--device", default="cpu")
-    de.add_argument("--score-thresh", type=float, default=0.0)
+    de.add_argument(
+        "--score-thresh",
+        default="0",
+        help="minimum score: one value (0.3), one per class in class order (0.4,0.3,0.3,0.3,0.3) or "
+        "class:value pairs (car:0.4,pedestrian:0.3; others 0, or a bare default: 0.2,car:0.4)",
+    )
     de.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    de.add_argument("--png", default=None, help="write a bird's-eye view here")
+    de.add_argument("--json-dir", default=None, help="also write <stem>.json per input file into this folder")
+    de.add_argument(
+        "--png", default=None, help="write a bird's-eye view here (many-file run: a folder, <stem>.png each)"
+    )
+    de.add_argument(
+        "--extent", type=float, default=None, help="PNG view half-width in metres (default: fit the cloud)"
+    )
     de.add_argument(
         "--no-calibrate",
         action="store_true",
@@ -75,7 +98,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit status when stdout is closed before we are done (``fsd detect ... | head``): 128 + SIGPIPE, what
+#: the shell reports for a tool that SIGPIPE ended.
+EXIT_BROKEN_PIPE = 141
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; a reader that closes stdout early ends it quietly with EXIT_BROKEN_PIPE."""
+    try:
+        rc = _main(argv)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the standard way (Python docs, "Note on SIGPIPE"): point stdout at devnull so the interpreter's
+        # flush at exit does not raise again, and stop without a traceback
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    return rc
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:2] == ["bench", "range"]:
         from fsd.bench_range import main as bench_range_main
@@ -103,10 +145,12 @@ def main(argv: list[str] | None = None) -> int:
             Path(args.json).write_text(json.dumps(result, indent=2))
         return 0
     if args.command == "detect":
-        from fsd.tasks import run_detect
+        from fsd.tasks import detect_files
 
-        print(run_detect(args))
-        return 0
+        if args.extent is not None and args.extent <= 0:
+            raise SystemExit(f"fsd detect: --extent must be > 0 metres, got {args.extent}")
+        failed = detect_files(args, lambda text: print(text, flush=True))
+        return 1 if failed else 0
     if args.command == "bench" and args.bench == "latency":
         from fsd.bench_latency import run_latency
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 
 def run_train(args):
@@ -97,35 +98,125 @@ def run_eval(
 UNMOUNTED_FORMATS = ("pcd", "npy", "bin")
 
 
-def run_detect(args) -> str:
-    """`fsd detect`: boxes of one file, in the file's own frame, as a table or JSON.
+#: File name endings `fsd detect` picks up in a folder (the reader is then inferred per file).
+POINT_SUFFIXES = (".bin", ".pcd", ".npy", ".feather")
 
-    For formats without a known mounting (UNMOUNTED_FORMATS) the ground plane and height are estimated
-    from the cloud (``fsd.data.calibrate``) unless ``args.no_calibrate``; a failed estimate warns on
-    stderr and keeps the file's frame.
+
+def _is_glob(spec: str) -> bool:
+    return any(ch in spec for ch in "*?[")
+
+
+def expand_inputs(specs: str | list[str]) -> tuple[list[Path], bool]:
+    """The files named by `fsd detect --input` and whether this is a many-file run.
+
+    Each spec is a file, a folder (its files ending in POINT_SUFFIXES, sorted, not recursive) or a glob
+    (``scans/*.pcd``, ``**`` recursive; sorted). A run is many-file when it has several specs, or any is
+    a folder or a glob, even one that matched a single file: the output shape depends on the command
+    line, not on what it matched. A folder or glob that matches nothing is an error naming it.
     """
+    import glob
+
+    specs = [specs] if isinstance(specs, str) else list(specs)
+    files: list[Path] = []
+    for spec in specs:
+        path = Path(spec)
+        if path.is_dir():
+            found = sorted(
+                f for f in path.iterdir() if f.is_file() and f.name.lower().endswith(POINT_SUFFIXES)
+            )
+            what = f"folder {spec} has no point files ({', '.join(POINT_SUFFIXES)})"
+        elif _is_glob(spec) and not path.exists():
+            found = sorted(Path(f) for f in glob.glob(spec, recursive=True) if Path(f).is_file())
+            what = f"glob {spec!r} matches no file"
+        elif not path.exists():
+            raise FileNotFoundError(f"no such file or folder: {spec}")
+        else:
+            found, what = [path], ""
+        if not found:
+            raise FileNotFoundError(what)
+        files += found
+    many = len(specs) > 1 or any(Path(s).is_dir() or (_is_glob(s) and not Path(s).exists()) for s in specs)
+    return files, many
+
+
+def _output_names(files: list[Path]) -> list[str]:
+    """One output file stem per input (its stem; ValueError if two inputs share one)."""
+    stems = [f.name[: -len(".pcd.bin")] if f.name.endswith(".pcd.bin") else f.stem for f in files]
+    seen: dict[str, Path] = {}
+    for stem, f in zip(stems, files, strict=True):
+        if stem in seen:
+            raise ValueError(f"{seen[stem]} and {f} would write the same {stem}.json/.png; run them apart")
+        seen[stem] = f
+    return stems
+
+
+def detect_files(args, emit) -> int:
+    """`fsd detect` over one or many files: calls ``emit(text)`` once per file as soon as it is done.
+
+    One file (``--input FILE``): a table, or with ``--json`` one indented JSON document; ``--png`` is
+    the image path. Many files (see ``expand_inputs``): with ``--json`` a JSON Lines stream, one compact
+    document per file in input order (the same keys as the one-file document); else one table per file;
+    ``--png`` is then a folder that gets ``<stem>.png`` per file. ``--json-dir DIR`` also writes
+    ``DIR/<stem>.json`` per file. In a many-file run a file that cannot be read or detected is reported
+    on stderr (``error: FILE: reason``) and skipped. Returns the number of files that failed.
+
+    Score thresholds (``args.score_thresh``: a value, a list in class order or ``class:value`` map; see
+    ``fsd.structures.score_thresholds``) apply to the final detections. ``args.extent`` (metres, or
+    None to fit the cloud) is the half-width of the PNG's view.
+    """
+    import sys
+
+    from fsd.detector import load_detector
+    from fsd.structures import score_thresholds
+
+    files, many = expand_inputs(args.input)
+    stems = _output_names(files) if many else [files[0].stem]
+    png = getattr(args, "png", None)
+    json_dir = getattr(args, "json_dir", None)
+    detector = load_detector(args.checkpoint, args.device)
+    thresholds = score_thresholds(args.score_thresh, detector.class_names)
+    failed = 0
+    for path, stem in zip(files, stems, strict=True):
+        png_path = (Path(png) / f"{stem}.png" if many else Path(png)) if png else None
+        try:
+            doc, text = _detect_one(args, detector, path, thresholds, png_path)
+        except (OSError, ValueError) as exc:
+            if not many:
+                raise
+            print(f"error: {path}: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        if json_dir:
+            Path(json_dir).mkdir(parents=True, exist_ok=True)
+            (Path(json_dir) / f"{stem}.json").write_text(json.dumps(doc, indent=2) + "\n")
+        if args.json:
+            emit(json.dumps(doc, separators=(",", ":")) if many else json.dumps(doc, indent=2))
+        else:
+            emit(text + ("\n" if many else ""))
+    return failed
+
+
+def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -> tuple[dict, str]:
+    """One file through the detector: its JSON document and its table text."""
     import sys
 
     from fsd.data.calibrate import calibrate_frame
     from fsd.data.readers import infer_format, read_frame
-    from fsd.detector import load_detector
 
-    fmt = args.format or infer_format(args.input)
-    frame = read_frame(args.input, fmt)
+    fmt = args.format or infer_format(path)
+    frame = read_frame(path, fmt)
     mount = None
     if fmt in UNMOUNTED_FORMATS and not getattr(args, "no_calibrate", False):
         frame, mount = calibrate_frame(frame)
         if not mount.ok:
-            print(f"warning: {args.input}: {mount.summary()} (--no-calibrate to skip)", file=sys.stderr)
-    detector = load_detector(args.checkpoint, args.device)
-    det = detector.predict([frame.points])[0]
-    keep = det.scores >= args.score_thresh
-    det = type(det)(det.boxes[keep], det.scores[keep], det.labels[keep], det.class_names)
-    if args.png:
+            print(f"warning: {path}: {mount.summary()} (--no-calibrate to skip)", file=sys.stderr)
+    det = detector.predict([frame.points])[0].above(thresholds)
+    if png_path is not None:
         from fsd.viz import render_bev
 
         gt = frame.boxes if len(frame.boxes) else None
-        render_bev(args.png, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt)
+        render_bev(png_path, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt,
+                   class_names=det.class_names, extent_m=getattr(args, "extent", None))  # fmt: skip
     in_file = det.transformed(frame.sensor_from_canonical)
     rows = [
         {
@@ -135,12 +226,10 @@ def run_detect(args) -> str:
         }
         for name, s, b in zip(in_file.names, in_file.scores, in_file.boxes, strict=True)
     ]
-    if args.json:
-        out: dict[str, object] = {"input": str(args.input), "model": detector.source, "detections": rows}
-        if mount is not None:
-            out["mount"] = mount_json(mount)
-        return json.dumps(out, indent=2)
-    lines = [f"{len(rows)} detections from {args.input} ({detector.source})"]
+    doc: dict[str, object] = {"input": str(path), "model": detector.source, "detections": rows}
+    if mount is not None:
+        doc["mount"] = mount_json(mount)
+    lines = [f"{len(rows)} detections from {path} ({detector.source})"]
     if mount is not None:
         lines.append(mount.summary())
     lines += [
@@ -148,7 +237,14 @@ def run_detect(args) -> str:
         f"l={r['l']:5.2f} w={r['w']:5.2f} h={r['h']:5.2f} yaw={r['yaw']:6.2f}"
         for r in rows
     ]
-    return "\n".join(lines)
+    return doc, "\n".join(lines)
+
+
+def run_detect(args) -> str:
+    """`fsd detect` as one string (what ``detect_files`` emits, joined by newlines)."""
+    out: list[str] = []
+    detect_files(args, out.append)
+    return "\n".join(out)
 
 
 def mount_json(mount) -> dict:

@@ -1,0 +1,155 @@
+"""`fsd detect` over folders and globs (JSON Lines, --json-dir, --png folder, --extent), per-class score
+thresholds on the final detections, and a quiet stop when stdout closes early (| head).
+
+A stub detector stands in for the model (fixed boxes, known scores) so these run in well under a second;
+the real model through the same code is tests/test_cli_smoke.py and tests/data/test_calibrate_detect.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fsd.cli import EXIT_BROKEN_PIPE
+from fsd.cli import main as fsd_main
+from fsd.structures import CLASS_NAMES
+
+ROOT = Path(__file__).resolve().parents[1]
+# car 0.5, car 0.35, pedestrian 0.35, cyclist 0.1 at 10-40 m
+BOXES = np.array(
+    [[10, 0, 1, 4, 2, 1.5, 0], [20, 5, 1, 4, 2, 1.5, 0], [30, -5, 1, 1, 1, 2, 0], [40, 0, 1, 2, 1, 2, 0]]
+)
+STUB = f"""
+import numpy as np
+import fsd.detector
+from fsd.structures import Detections
+
+
+class Stub:
+    class_names = {CLASS_NAMES!r}
+    source = "stub"
+
+    def __init__(self, delay_s=0.0):
+        self.delay_s = delay_s
+
+    def predict(self, clouds):
+        import time
+
+        time.sleep(self.delay_s)
+        boxes = np.array({BOXES.tolist()!r}, np.float32)
+        return [Detections(boxes, np.array([0.5, 0.35, 0.35, 0.1], np.float32), np.array([0, 0, 3, 4]))]
+"""
+
+
+@pytest.fixture
+def stub(monkeypatch):
+    namespace: dict = {}
+    exec(STUB, namespace)  # noqa: S102 - the stub above, shared with the subprocess test
+    monkeypatch.setattr("fsd.detector.load_detector", lambda *a, **k: namespace["Stub"]())
+
+
+@pytest.fixture
+def scans(tmp_path) -> Path:
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("b.npy", "a.npy", "c.npy"):
+        np.save(folder / name, rng.uniform(-50, 50, (500, 4)).astype(np.float32))
+    (folder / "notes.txt").write_text("not a cloud")
+    return folder
+
+
+def _run(argv: list[str]) -> tuple[int, str]:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = fsd_main(argv)
+    return rc, buf.getvalue()
+
+
+def test_folder_gives_json_lines_in_order_with_per_class_thresholds(stub, scans, tmp_path):
+    rc, out = _run(["detect", "--input", str(scans), "--json", "--no-calibrate", "--json-dir",
+                    str(tmp_path / "js"), "--score-thresh", "car:0.4,pedestrian:0.3"])  # fmt: skip
+    assert rc == 0
+    docs = [json.loads(line) for line in out.splitlines()]
+    assert [Path(d["input"]).name for d in docs] == ["a.npy", "b.npy", "c.npy"]  # sorted; notes.txt skipped
+    for d in docs:  # the 0.35 car is below car:0.4; the cyclist has the default 0
+        got = [(r["label"], r["score"]) for r in d["detections"]]
+        assert got == [("car", 0.5), ("pedestrian", 0.35), ("cyclist", 0.1)]
+    written = sorted(p.name for p in (tmp_path / "js").iterdir())
+    assert written == ["a.json", "b.json", "c.json"]
+    assert json.loads((tmp_path / "js" / "a.json").read_text()) == docs[0]
+
+
+@pytest.mark.parametrize(
+    ("thresh", "labels"),
+    [("0.3", ["car", "car", "pedestrian"]), ("0.6,0,0,0.3,0.05", ["pedestrian", "cyclist"]), ("0", None)],
+)
+def test_glob_and_threshold_forms(stub, scans, thresh, labels):
+    rc, out = _run(["detect", "--input", str(scans / "a*.npy"), "--json", "--no-calibrate",
+                    "--score-thresh", thresh])  # fmt: skip
+    (line,) = out.splitlines()  # a glob is a many-file run even when it matches one file: JSON Lines
+    got = [r["label"] for r in json.loads(line)["detections"]]
+    assert got == (labels or ["car", "car", "pedestrian", "cyclist"])
+
+
+def test_one_file_keeps_the_indented_document_and_bad_threshold_is_an_error(stub, scans):
+    rc, out = _run(["detect", "--input", str(scans / "a.npy"), "--json", "--no-calibrate"])
+    assert rc == 0 and out.startswith("{\n") and len(json.loads(out)["detections"]) == 4
+    with pytest.raises(ValueError, match="'van': no such class"):
+        _run(["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--score-thresh", "van:0.3"])
+
+
+def test_png_folder_and_extent(stub, scans, tmp_path):
+    pytest.importorskip("matplotlib")
+    from matplotlib.image import imread
+
+    rc, out = _run(["detect", "--input", str(scans / "a.npy"), str(scans / "b.npy"), "--no-calibrate",
+                    "--png", str(tmp_path / "png"), "--extent", "15"])  # fmt: skip
+    assert rc == 0 and out.count("4 detections from") == 2
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["a.png", "b.png"]
+    rc, _ = _run(
+        ["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--png", str(tmp_path / "w.png")]
+    )
+    wide, narrow = imread(tmp_path / "w.png"), imread(tmp_path / "png" / "a.png")
+    assert wide.shape == narrow.shape and np.abs(wide - narrow).sum() > 1000  # a 15 m view differs from 50 m
+    with pytest.raises(SystemExit, match="--extent must be > 0"):
+        _run(["detect", "--input", str(scans / "a.npy"), "--extent", "0"])
+
+
+def test_bad_file_in_folder_is_reported_and_skipped(stub, scans, capsys):
+    (scans / "broken.npy").write_bytes(b"not numpy")
+    rc, out = _run(["detect", "--input", str(scans), "--json", "--no-calibrate"])
+    assert rc == 1 and len(out.splitlines()) == 3
+    err = capsys.readouterr().err
+    assert "error: " in err and "broken.npy" in err
+    with pytest.raises(FileNotFoundError, match="matches no file"):
+        _run(["detect", "--input", str(scans / "*.pcd")])
+    with pytest.raises(FileNotFoundError, match="no such file or folder"):
+        _run(["detect", "--input", str(scans / "missing.npy")])
+
+
+def test_closed_stdout_ends_quietly_with_141(scans):
+    """`fsd detect FOLDER --json | head -n 1`: no traceback, exit status 128 + SIGPIPE."""
+    for i in range(30):
+        np.save(scans / f"s{i:02d}.npy", np.zeros((10, 4), np.float32))
+    code = STUB + (
+        "fsd.detector.load_detector = lambda *a, **k: Stub(delay_s=0.01)\n"
+        "from fsd.cli import main\n"
+        f"raise SystemExit(main(['detect', '--input', {str(scans)!r}, '--json', '--no-calibrate']))\n"
+    )
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env)  # fmt: skip
+    assert proc.stdout is not None and proc.stderr is not None
+    first = proc.stdout.readline()
+    proc.stdout.close()  # what head does after its first line
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == EXIT_BROKEN_PIPE, err
+    assert json.loads(first)["detections"] and "Traceback" not in err and "BrokenPipe" not in err
