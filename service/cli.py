@@ -87,6 +87,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="static sharding: serve exactly these sensor ids, comma list (e.g. front,rear)",
     )
     run.add_argument("--membership-key", help="liveliness prefix of the dynamic pool (default fsd/workers)")
+    ros = run.add_argument_group("ROS 2 over rmw_zenoh (README, ROS 2)")
+    ros.add_argument(
+        "--ros2-topic",
+        dest="ros2_topics",
+        metavar="TOPIC",
+        action="append",
+        help="sensor_msgs/msg/PointCloud2 topic to detect on, repeatable (e.g. /lidar/top; sensor id lidar.top)",
+    )
+    ros.add_argument(
+        "--ros2-domain", type=int, metavar="ID", help="ROS domain id (default: ROS_DOMAIN_ID, else 0)"
+    )
+    ros.add_argument(
+        "--ros2-output-topic",
+        help="topic of the vision_msgs/msg/Detection3DArray output (default /fsd/detections)",
+    )
     run.add_argument(
         "--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch"
     )
@@ -183,6 +198,9 @@ def _run(args: argparse.Namespace) -> int:
         sharding=args.sharding,
         static_sensors=args.static_sensors,
         membership_key=args.membership_key,
+        ros2_topics=args.ros2_topics,
+        ros2_domain=args.ros2_domain,
+        ros2_output_topic=args.ros2_output_topic,
         debug_extra_latency_ms=args.debug_extra_latency_ms,
     )
     return run_worker(settings)

@@ -227,11 +227,53 @@ class WorkerSettings(ZenohSettings):
     membership_key: str = Field(
         "fsd/workers", description="Liveliness prefix of the dynamic pool: tokens <key>/<worker_id>."
     )
+    ros2_topics: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="ROS 2 sensor_msgs/msg/PointCloud2 topics taken over rmw_zenoh (comma list), e.g. "
+        "'/lidar/top'; the sensor id is the topic without its leading '/', '/' -> '.' ('lidar.top').",
+    )
+    ros2_domain: int = Field(
+        0,
+        ge=0,
+        le=232,
+        validation_alias=AliasChoices("ros2_domain", "FSD_ROS2_DOMAIN", "ROS_DOMAIN_ID"),
+        description="ROS domain id of the ROS 2 topics (default: ROS_DOMAIN_ID, else 0).",
+    )
+    ros2_output_topic: str = Field(
+        "/fsd/detections",
+        description="ROS 2 topic of the vision_msgs/msg/Detection3DArray published for each ROS 2 input.",
+    )
 
     @field_validator("static_sensors", mode="before")
     @classmethod
     def _sensor_list(cls, value: Any) -> Any:
         return _split_list(value)
+
+    @field_validator("ros2_topics", mode="before")
+    @classmethod
+    def _topic_list(cls, value: Any) -> Any:
+        return _split_list(value)
+
+    @field_validator("ros2_topics")
+    @classmethod
+    def _ros2_topics(cls, value: list[str]) -> list[str]:
+        from service.ros2 import sensor_id_from_topic
+
+        seen: dict[str, str] = {}
+        for topic in value:
+            sensor_id = sensor_id_from_topic(topic)  # ValueError naming the ROS 2 name rule broken
+            if sensor_id in seen:
+                raise ValueError(f"ROS 2 topics {seen[sensor_id]!r} and {topic!r} are the same topic")
+            seen[sensor_id] = topic
+        return value
+
+    @field_validator("ros2_output_topic")
+    @classmethod
+    def _ros2_output_topic(cls, value: str) -> str:
+        from service.ros2 import sensor_id_from_topic
+
+        sensor_id_from_topic(value)  # the same name rules
+        return value
 
     @field_validator("input_key")
     @classmethod
@@ -295,6 +337,12 @@ class WorkerSettings(ZenohSettings):
     def codec_limits(self) -> CodecLimits:
         """The decode limits these settings ask for."""
         return CodecLimits(max_points=self.max_points, max_bytes=self.max_bytes, nonfinite=self.nonfinite)
+
+    def ros2_sensors(self) -> dict[str, str]:
+        """ROS 2 topic -> sensor id of every ros2_topics entry ('/lidar/top' -> 'lidar.top')."""
+        from service.ros2 import sensor_id_from_topic
+
+        return {topic: sensor_id_from_topic(topic) for topic in self.ros2_topics}
 
     def sensor_for(self, sensor_id: str, key: str) -> SensorSettings | None:
         """The first per-sensor entry matching a cloud, or None (identity transform, scale 1)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import socket
 import time
 
@@ -158,3 +159,31 @@ def test_zenoh_config_env_var_is_honoured(tmp_path, monkeypatch: pytest.MonkeyPa
     s = load_worker_settings()
     assert s.zenoh_config == path
     assert json.loads(zenoh_config(s).get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+
+
+def test_ros2_topics_and_domain_from_env_and_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    s = load_worker_settings()
+    assert (s.ros2_topics, s.ros2_domain, s.ros2_output_topic) == ([], 0, "/fsd/detections")
+    monkeypatch.setenv("ROS_DOMAIN_ID", "7")
+    monkeypatch.setenv("FSD_ROS2_TOPICS", "/lidar/top, /robot1/lidar/front/")
+    s = load_worker_settings()
+    assert s.ros2_domain == 7
+    assert s.ros2_sensors() == {"/lidar/top": "lidar.top", "/robot1/lidar/front/": "robot1.lidar.front"}
+    monkeypatch.setenv("FSD_ROS2_DOMAIN", "9")  # ours before ROS's variable, a flag before both
+    assert load_worker_settings().ros2_domain == 9
+    assert load_worker_settings(ros2_domain=3, ros2_topics=["/a"]).ros2_sensors() == {"/a": "a"}
+
+
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        ({"ros2_topics": ["/lidar/top", "lidar/top/"]}, "same topic"),
+        ({"ros2_topics": ["/lidar.top"]}, "ROS 2 name token"),
+        ({"ros2_domain": 233}, "ros2_domain"),
+        ({"ros2_output_topic": "/fsd/*"}, "ros2_output_topic"),
+    ],
+)
+def test_bad_ros2_settings_are_startup_errors(overrides: dict, needle: str) -> None:
+    with pytest.raises(StartupError, match=re.escape(needle)):
+        load_worker_settings(**overrides)
