@@ -5,9 +5,12 @@ Threads (DESIGN.md house rule 9: zenoh is an edge):
 - zenoh's subscriber thread runs ``_on_cloud``: skip (undecoded, counted ``not_owned``) a cloud of a
   sensor another worker owns (service.membership), else copy the payload, decode and validate it (bounded,
   no zenoh calls, no waiting), then put it in the per-sensor latest-wins inbox or queue an ErrorV1.
+  Each ROS 2 topic (``ros2_topics``) has its own subscriber on rmw_zenoh's key, whose thread runs
+  ``_on_ros_cloud``: the same steps with the CDR PointCloud2 decoder (service.ros2).
 - zenoh's liveliness subscriber thread updates the live member set of the dynamic pool (never blocks).
 - the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, publish
-  each cloud's DetectionsV1 and LatencyV1 (no hand-off to another thread: one less wake-up per frame).
+  each cloud's DetectionsV1 and LatencyV1 (no hand-off to another thread: one less wake-up per frame),
+  and for a ROS 2 input also a vision_msgs/msg/Detection3DArray on the ROS output topic.
 - the outbox thread publishes errors (queued by the subscriber callback), health every period, and
   replies to health queries (queued by the queryable callback) on the concrete key.
 - the main thread opens the session, waits for a signal and runs the lifecycle
@@ -19,13 +22,16 @@ from __future__ import annotations
 import hashlib
 import os
 import queue
+import re
 import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from functools import partial
 from typing import TextIO
 
+import numpy as np
 import zenoh
 
 from schemas import DetectionsV1, ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
@@ -36,6 +42,18 @@ from service.inbox import LatestInbox, collect_batch
 from service.membership import Membership, Ownership, StaticOwnership, worker_from_key
 from service.mount import SensorMount, SensorMounts
 from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
+from service.ros2 import (
+    decode_attachment,
+    decode_pointcloud2,
+    decoded_cloud,
+    encode_attachment,
+    encode_detection3d_array,
+    node_liveliness_key,
+    publication_key,
+    publisher_gid,
+    publisher_liveliness_key,
+    subscription_key,
+)
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
 
@@ -51,6 +69,7 @@ class _Inbound:
     cloud: DecodedCloud
     received_ns: int
     decode_ms: float
+    ros: bool = False  # a ROS 2 PointCloud2: its detections also go out as a Detection3DArray
 
 
 @dataclass(frozen=True)
@@ -98,6 +117,14 @@ class Worker:
         self._token: zenoh.LivelinessToken | None = None
         self._role_token: zenoh.LivelinessToken | None = None
         self._liveliness_sub: zenoh.Subscriber | None = None
+        # ROS 2 (rmw_zenoh): one subscriber per topic, one Detection3DArray publisher, the graph tokens
+        self._ros_sensors = settings.ros2_sensors()  # topic -> sensor id
+        self._ros_subscribers: list[zenoh.Subscriber] = []
+        self._ros_graph: list[zenoh.LivelinessToken] = []
+        self._pub_ros: zenoh.Publisher | None = None
+        self._ros_gid = publisher_gid(f"{settings.worker_id}/{settings.ros2_output_topic}")
+        self._ros_out_seq = 0  # rmw_zenoh attachment sequence number, from 1 (predictor thread only)
+        self._ros_in_seq: dict[str, int] = {}  # per ROS sensor, for clouds without an rmw attachment
         self._threads: list[threading.Thread] = []
         self.ownership: Ownership
         if settings.sharding == "static":
@@ -127,6 +154,13 @@ class Worker:
         self._pub_health = session.declare_publisher(s.health_key, **self._small_qos())
         self._pub_err = session.declare_publisher(s.errors_key, **self._small_qos())
         self._queryable = session.declare_queryable(self.health_query_key, self._on_query)
+        if self._ros_sensors:
+            self._pub_ros = session.declare_publisher(
+                publication_key(s.ros2_output_topic, domain=s.ros2_domain),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
         self._threads = [
             threading.Thread(target=self._outbox_loop, name="fsd-outbox", daemon=True),
             threading.Thread(target=self._predictor_loop, name="fsd-predictor", daemon=True),
@@ -142,6 +176,13 @@ class Worker:
         if isinstance(self.ownership, Membership):
             self._join_pool(self.ownership)
         self._subscriber = session.declare_subscriber(s.input_key, self._on_cloud)
+        for topic, sensor_id in self._ros_sensors.items():
+            key = subscription_key(topic, domain=s.ros2_domain)
+            self._ros_subscribers.append(
+                session.declare_subscriber(key, partial(self._on_ros_cloud, sensor_id=sensor_id))
+            )
+        if self._ros_sensors:
+            self._declare_ros_graph(session)
         if isinstance(self.ownership, Membership):
             self._token = session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
         self.monitor.set_state("ready")
@@ -190,6 +231,21 @@ class Worker:
                     found.append(member)
         membership.seed(found, since_ns)
 
+    def _declare_ros_graph(self, session: zenoh.Session) -> None:
+        """rmw_zenoh graph tokens of our node and its Detection3DArray publisher (``ros2 topic list`` reads them).
+
+        Node name: ``fsd_<worker id>`` with every character outside [A-Za-z0-9_] replaced by '_'.
+        """
+        s = self.settings
+        zid = str(session.info.zid())
+        node = "fsd_" + re.sub(r"[^A-Za-z0-9_]", "_", s.worker_id)
+        liveliness = session.liveliness()
+        for key in (
+            node_liveliness_key(zid, node, domain=s.ros2_domain),
+            publisher_liveliness_key(zid, node, s.ros2_output_topic, domain=s.ros2_domain, entity_id=1),
+        ):
+            self._ros_graph.append(liveliness.declare_token(key))
+
     def _open_session(self) -> zenoh.Session:
         """The worker's session; RuntimeError when start() has not opened it (or stop() closed it)."""
         if self._session is None:
@@ -212,10 +268,11 @@ class Worker:
         timeout_s = self.settings.drain_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         self.monitor.set_state("draining")
-        for entity in (self._subscriber, self._token):
+        for entity in (self._subscriber, self._token, *self._ros_subscribers):
             if entity is not None:
                 entity.undeclare()
         self._subscriber = self._token = None
+        self._ros_subscribers = []
         self._outbox.put(("health", None))
         self._draining.set()
         self._inbox.close()
@@ -249,6 +306,9 @@ class Worker:
         self._close()
 
     def _close(self) -> None:
+        for token in self._ros_graph:
+            token.undeclare()
+        self._ros_graph = []
         if self._role_token is not None:
             self._role_token.undeclare()
             self._role_token = None
@@ -300,14 +360,54 @@ class Worker:
         try:
             cloud = decode_cloud(sample.payload.to_bytes(), self._limits, sensor_id)
         except CloudRejected as exc:
-            try:
-                err = exc.to_error(key, self.settings.worker_id, sensor_id)
-            except Exception as build_exc:  # e.g. a header value that does not fit ErrorV1
-                self._reject_last_resort(key, sensor_id, build_exc, exc)
-                return
-            self._reject(key, sensor_id, err)
+            self._refuse(key, sensor_id, exc)
             return
         inbound = _Inbound(key, cloud, t0, (time.monotonic_ns() - t0) / 1e6)
+        self._inbox.put(sensor_id, inbound, lambda d: self.monitor.queued(sensor_id, key, d is not None))
+
+    def _refuse(self, key: str, sensor_id: str, exc: CloudRejected) -> None:
+        """A cloud the codec refused: its ErrorV1 queued and counted rejected (or the last resort)."""
+        try:
+            err = exc.to_error(key, self.settings.worker_id, sensor_id)
+        except Exception as build_exc:  # e.g. a header value that does not fit ErrorV1
+            self._reject_last_resort(key, sensor_id, build_exc, exc)
+            return
+        self._reject(key, sensor_id, err)
+
+    def _on_ros_cloud(self, sample: zenoh.Sample, sensor_id: str) -> None:
+        """Subscriber callback of one ROS 2 topic: as _on_cloud, for CDR sensor_msgs/msg/PointCloud2."""
+        key = str(sample.key_expr)
+        try:
+            self._handle_ros_cloud(sample, key, sensor_id)
+        except Exception as exc:
+            self._reject_last_resort(key, sensor_id, exc)
+
+    def _handle_ros_cloud(self, sample: zenoh.Sample, key: str, sensor_id: str) -> None:
+        """Decode a PointCloud2 into the pipeline's DecodedCloud (header frame_id and stamp kept); counters last.
+
+        seq is rmw_zenoh's attachment sequence number when the sample carries one, else this worker's count
+        of the topic's messages (from 0).
+        """
+        t0 = time.monotonic_ns()
+        if self.monitor.num_sensors() >= self.settings.max_sensors and not self.monitor.has_sensor(sensor_id):
+            self._reject_unknown(key, sensor_id)
+            return
+        if not self.ownership.owns(sensor_id):
+            self.monitor.not_owned(sensor_id, key)
+            return
+        # one subscriber (one callback thread) per topic and sensor: this counter has a single writer
+        count = self._ros_in_seq.get(sensor_id, 0)
+        self._ros_in_seq[sensor_id] = count + 1
+        raw = sample.attachment
+        attachment = decode_attachment(None if raw is None else raw.to_bytes())
+        seq = count if attachment is None or attachment.sequence_number < 0 else attachment.sequence_number
+        try:
+            cloud = decoded_cloud(decode_pointcloud2(sample.payload.to_bytes(), self._limits), sensor_id, seq)
+        except CloudRejected as exc:
+            exc.seq = seq
+            self._refuse(key, sensor_id, exc)
+            return
+        inbound = _Inbound(key, cloud, t0, (time.monotonic_ns() - t0) / 1e6, ros=True)
         self._inbox.put(sensor_id, inbound, lambda d: self.monitor.queued(sensor_id, key, d is not None))
 
     def _reject_last_resort(
@@ -523,6 +623,8 @@ class Worker:
         t0 = time.monotonic_ns()
         msg = result.message
         self._pub_det.put(msg.model_dump_json())
+        if result.inbound.ros:
+            self._publish_ros(msg)
         t1 = time.monotonic_ns()
         header: PointCloudV1 = result.inbound.cloud.msg
         self.monitor.processed(result.sensor_id, header.seq, header.stamp_ns)
@@ -540,6 +642,30 @@ class Worker:
             age_ms=(time.time_ns() - header.stamp_ns) / 1e6,
         )
         self._pub_lat.put(latency.model_dump_json())
+
+    def _publish_ros(self, msg: DetectionsV1) -> None:
+        """The Detection3DArray of one ROS 2 input (the DetectionsV1's boxes, same order), rmw attachment on."""
+        pub = self._pub_ros
+        if pub is None:
+            return
+        boxes = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in msg.boxes], dtype=np.float64)
+        try:
+            payload = encode_detection3d_array(
+                boxes.reshape(-1, 7),
+                np.array([b.score for b in msg.boxes], dtype=np.float64),
+                np.array([b.label_id for b in msg.boxes], dtype=np.int64),
+                msg.class_names,
+                msg.frame_id,
+                msg.stamp_ns,
+            )
+        except ValueError as exc:  # e.g. a stamp past 2038 (int32 seconds): DetectionsV1 is out already
+            self._log_once(
+                f"ros-encode:{msg.sensor_id}",
+                f"fsd-service: warning: no Detection3DArray for sensor {msg.sensor_id!r}: {exc}",
+            )
+            return
+        self._ros_out_seq += 1
+        pub.put(payload, attachment=encode_attachment(self._ros_out_seq, time.time_ns(), self._ros_gid))
 
     def _publish_health(self) -> None:
         if self._session is not None:
@@ -601,9 +727,15 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         worker.start()
         info = worker.monitor.model
         what = "model unknown" if info is None else f"{info.name} {info.version} on {info.device}"
+        ros = ""
+        if settings.ros2_topics:
+            ros = (
+                f"; ROS 2 domain {settings.ros2_domain}: PointCloud2 from {list(settings.ros2_topics)}, "
+                f"Detection3DArray on {settings.ros2_output_topic!r}"
+            )
         print(
             f"fsd-service: ready: {what}; listening on {settings.listen}, "
-            f"clouds from {settings.input_key!r}; health at {worker.health_query_key!r}; "
+            f"clouds from {settings.input_key!r}{ros}; health at {worker.health_query_key!r}; "
             f"{_sharding_line(worker.ownership)}",
             file=log,
             flush=True,

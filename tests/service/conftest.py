@@ -153,3 +153,9 @@ def session_to():
     yield make
     for session in opened:
         session.close()
+
+
+@pytest.fixture(scope="session")
+def worker_starter():
+    """start_worker as a fixture, for test modules that should not import this conftest by name."""
+    return start_worker

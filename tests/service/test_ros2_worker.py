@@ -1,0 +1,196 @@
+"""ROS 2 in and out of a worker process over real zenoh on loopback (no ROS install: rosbags writes the CDR).
+
+A PointCloud2 of a real KITTI scan on rmw_zenoh's key gives DetectionsV1 with the ROS header echoed and a
+vision_msgs Detection3DArray with the same boxes; malformed CDR gives ErrorV1 with exact counters; the worker
+declares rmw_zenoh's graph tokens.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from schemas import DetectionsV1, ErrorV1
+from service import ros2
+from service.tools import query_health
+
+KITTI_SCAN = (
+    Path(__file__).resolve().parents[2]
+    / ".."
+    / "shared"
+    / "data"
+    / "real"
+    / "kitti"
+    / "training"
+    / "velodyne"
+).resolve() / "000000.bin"
+STAMP_NS = 1_700_000_000_123_456_789
+FLOAT32 = 7
+TOPIC, BAD_TOPIC = "/lidar/top", "/lidar/bad"
+SENSORS = [{"sensor_id": "lidar.top", "z_offset": 1.73}, {"sensor_id": "lidar.bad", "z_offset": 1.73}]
+
+
+def pointcloud2(points: np.ndarray, frame_id: str = "velodyne", stamp_ns: int = STAMP_NS) -> bytes:
+    """CDR of a packed little-endian float32 x, y, z, intensity PointCloud2 (points [N, 4]) written by rosbags."""
+    store = ros2.typestore()
+    types = store.types
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    header = types["std_msgs/msg/Header"](
+        stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
+    )
+    pf = types["sensor_msgs/msg/PointField"]
+    msg = types[ros2.POINTCLOUD2](
+        header=header,
+        height=1,
+        width=len(pts),
+        fields=[
+            pf(name=c, offset=4 * i, datatype=FLOAT32, count=1)
+            for i, c in enumerate("x y z intensity".split())
+        ],
+        is_bigendian=False,
+        point_step=16,
+        row_step=16 * len(pts),
+        data=pts.view(np.uint8).reshape(-1),
+        is_dense=True,
+    )
+    return bytes(store.serialize_cdr(msg, ros2.POINTCLOUD2))
+
+
+class Queues:
+    """One queue per subscribed key; callbacks only copy the sample's parts and enqueue."""
+
+    def __init__(self, session: zenoh.Session, *keys: str):
+        self.queues: dict[str, queue.Queue] = {k: queue.Queue() for k in keys}
+        self._subs = [
+            session.declare_subscriber(k, lambda s, k=k: self.queues[k].put(self._copy(s))) for k in keys
+        ]
+
+    @staticmethod
+    def _copy(sample: zenoh.Sample) -> tuple[str, bytes, bytes | None]:
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        return str(sample.key_expr), sample.payload.to_bytes(), attachment
+
+    def next(self, key: str, timeout_s: float = 60.0) -> tuple[str, bytes, bytes | None]:
+        return self.queues[key].get(timeout=timeout_s)  # bounded: queue.Empty fails the test
+
+
+def ros_publisher(session: zenoh.Session, topic: str) -> zenoh.Publisher:
+    """A publisher on the concrete rmw_zenoh key of topic (Jazzy hash), once the worker's subscriber matches."""
+    key = ros2.publication_key(topic, ros2.POINTCLOUD2)
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    deadline = time.monotonic() + 10
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert pub.matching_status.matching, "the worker's ROS 2 subscriber never matched"
+    return pub
+
+
+def sensor_stats(
+    session: zenoh.Session, worker_id: str, sensor_id: str, received: int, timeout_s: float = 30.0
+):
+    """The sensor's health counters once `received` messages are in and none is queued or in flight (bounded)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        (h,) = query_health(session, worker_id, 2.0)
+        found = [s for s in h.sensors if s.sensor_id == sensor_id]
+        done = (
+            found and found[0].received >= received and found[0].queue_depth == 0 and found[0].in_flight == 0
+        )
+        if done or time.monotonic() > deadline:
+            assert found, f"sensor {sensor_id} never appeared in health"
+            return found[0]
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def worker(checkpoint, worker_starter, tmp_path_factory):
+    w = worker_starter(
+        checkpoint,
+        tmp_path_factory.mktemp("ros"),
+        *("--ros2-topic", TOPIC, "--ros2-topic", BAD_TOPIC, "--ros2-domain", "0"),
+        *("--sensors", json.dumps(SENSORS), "--max-wait-ms", "0"),
+        worker_id="ros-w",
+    )
+    yield w
+    assert w.terminate() == 0
+
+
+def test_kitti_pointcloud2_gives_detections_and_a_detection3d_array(worker, session_to) -> None:
+    if not KITTI_SCAN.is_file():
+        pytest.skip(f"real KITTI scan not found at {KITTI_SCAN}")
+    points = np.fromfile(KITTI_SCAN, dtype="<f4").reshape(-1, 4)  # [N, 4] Velodyne frame
+    session = session_to(worker.endpoint)
+    out_key = ros2.publication_key("/fsd/detections")
+    q = Queues(session, "fsd/detections", out_key)
+    pub = ros_publisher(session, TOPIC)
+    gid = ros2.publisher_gid("test/lidar/top")
+    pub.put(pointcloud2(points), attachment=ros2.encode_attachment(5, time.time_ns(), gid))
+
+    det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
+    assert (det.sensor_id, det.frame_id, det.stamp_ns, det.seq) == ("lidar.top", "velodyne", STAMP_NS, 5)
+    assert len(det.boxes) > 0
+    key, payload, attachment = q.next(out_key)
+    assert (
+        key
+        == out_key
+        == (
+            "0/fsd/detections/vision_msgs::msg::dds_::Detection3DArray_/"
+            "RIHS01_793f5eab9595ac1c0da07873cc859db42eae51f0ee76056db8562515d830e018"
+        )
+    )
+    rmw = ros2.decode_attachment(attachment)  # rmw_zenoh subscribers drop samples without it
+    assert rmw is not None and rmw.sequence_number >= 1 and len(rmw.gid) == ros2.GID_SIZE
+    arr = ros2.typestore().deserialize_cdr(payload, ros2.DETECTION3D_ARRAY)
+    assert arr.header.frame_id == "velodyne"
+    assert arr.header.stamp.sec * 10**9 + arr.header.stamp.nanosec == STAMP_NS
+    assert len(arr.detections) == len(det.boxes)
+    for d, b in zip(arr.detections, det.boxes, strict=True):
+        c, q_ = d.bbox.center, d.bbox.center.orientation
+        got = [c.position.x, c.position.y, c.position.z, d.bbox.size.x, d.bbox.size.y, d.bbox.size.z]
+        np.testing.assert_allclose(got, [b.x, b.y, b.z, b.l, b.w, b.h], atol=1e-9)
+        assert abs(np.angle(np.exp(1j * (ros2.yaw_from_quaternion(q_.x, q_.y, q_.z, q_.w) - b.yaw)))) < 1e-9
+        assert (d.results[0].hypothesis.class_id, d.results[0].hypothesis.score) == (b.label, b.score)
+
+    s = sensor_stats(session, worker.worker_id, "lidar.top", 1)
+    assert (s.received, s.processed, s.dropped, s.rejected) == (1, 1, 0, 0)
+    assert s.key.startswith("0/lidar/top/sensor_msgs::msg::dds_::PointCloud2_/")
+    assert s.mount is not None and s.mount.source == "settings" and not s.unconfigured  # --sensors applies
+
+
+def test_malformed_cdr_gives_error_and_exact_counters(worker, session_to, clouds) -> None:
+    session = session_to(worker.endpoint)
+    q = Queues(session, "fsd/detections", "fsd/errors")
+    pub = ros_publisher(session, BAD_TOPIC)
+    good = pointcloud2(clouds[0], frame_id="lidar_bad_link", stamp_ns=42)
+    for payload in (b"\x00\x01\x00\x00not a point cloud", good[: len(good) // 2]):  # no attachment: seq 0, 1
+        pub.put(payload)
+        err = ErrorV1.model_validate_json(q.next("fsd/errors")[1])
+        assert err.sensor_id == "lidar.bad" and err.code == "decode" and "PointCloud2" in err.reason
+        assert err.key.startswith("0/lidar/bad/") and err.worker_id == worker.worker_id
+    pub.put(good)  # still served after the bad ones; its seq is the third message's count
+    det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
+    assert (det.sensor_id, det.frame_id, det.stamp_ns, det.seq) == ("lidar.bad", "lidar_bad_link", 42, 2)
+
+    s = sensor_stats(session, worker.worker_id, "lidar.bad", 3)
+    assert (s.received, s.processed, s.dropped, s.rejected, s.last_seq) == (3, 1, 0, 2, 2)
+
+
+def test_graph_tokens_let_ros2_tools_see_the_output_topic(worker, session_to) -> None:
+    session = session_to(worker.endpoint)
+    keys = [
+        str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok is not None
+    ]
+    nodes = [k for k in keys if "/NN/" in k]
+    pubs = [k for k in keys if "/MP/" in k]
+    assert len(nodes) == 1 and nodes[0].endswith("/fsd_ros_w")
+    assert (
+        len(pubs) == 1
+        and "/fsd_ros_w/%fsd%detections/vision_msgs::msg::dds_::Detection3DArray_/RIHS01_" in pubs[0]
+    )
