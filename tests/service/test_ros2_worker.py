@@ -1,7 +1,8 @@
 """ROS 2 in and out of a worker process over real zenoh on loopback (no ROS install: rosbags writes the CDR).
 
 A PointCloud2 of a real KITTI scan on rmw_zenoh's key gives DetectionsV1 with the ROS header echoed and a
-vision_msgs Detection3DArray with the same boxes; malformed CDR gives ErrorV1 with exact counters; the worker
+vision_msgs Detection3DArray with the same boxes; a ROS sensor without settings gets its mount estimated;
+malformed CDR gives ErrorV1 with exact counters; the worker
 declares rmw_zenoh's graph tokens.
 """
 
@@ -32,7 +33,7 @@ KITTI_SCAN = (
 ).resolve() / "000000.bin"
 STAMP_NS = 1_700_000_000_123_456_789
 FLOAT32 = 7
-TOPIC, BAD_TOPIC = "/lidar/top", "/lidar/bad"
+TOPIC, BAD_TOPIC, RAW_TOPIC = "/lidar/top", "/lidar/bad", "/lidar/raw"  # raw: no --sensors entry
 SENSORS = [{"sensor_id": "lidar.top", "z_offset": 1.73}, {"sensor_id": "lidar.bad", "z_offset": 1.73}]
 
 
@@ -114,7 +115,7 @@ def worker(checkpoint, worker_starter, tmp_path_factory):
     w = worker_starter(
         checkpoint,
         tmp_path_factory.mktemp("ros"),
-        *("--ros2-topic", TOPIC, "--ros2-topic", BAD_TOPIC, "--ros2-domain", "0"),
+        *("--ros2-topic", TOPIC, "--ros2-topic", BAD_TOPIC, "--ros2-topic", RAW_TOPIC, "--ros2-domain", "0"),
         *("--sensors", json.dumps(SENSORS), "--max-wait-ms", "0"),
         worker_id="ros-w",
     )
@@ -162,6 +163,24 @@ def test_kitti_pointcloud2_gives_detections_and_a_detection3d_array(worker, sess
     assert (s.received, s.processed, s.dropped, s.rejected) == (1, 1, 0, 0)
     assert s.key.startswith("0/lidar/top/sensor_msgs::msg::dds_::PointCloud2_/")
     assert s.mount is not None and s.mount.source == "settings" and not s.unconfigured  # --sensors applies
+
+
+def test_a_ros_sensor_without_settings_gets_its_mount_estimated(worker, session_to) -> None:
+    if not KITTI_SCAN.is_file():
+        pytest.skip(f"real KITTI scan not found at {KITTI_SCAN}")
+    points = np.fromfile(KITTI_SCAN, dtype="<f4").reshape(-1, 4)  # [N, 4] raw Velodyne frame, 1.73 m up
+    session = session_to(worker.endpoint)
+    q = Queues(session, "fsd/detections")
+    pub = ros_publisher(session, RAW_TOPIC)
+    for _ in range(3):  # one at a time: the estimate needs 3 clouds, none may be dropped
+        pub.put(pointcloud2(points))
+        det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
+        assert (det.sensor_id, det.frame_id) == ("lidar.raw", "velodyne")
+    s = sensor_stats(session, worker.worker_id, "lidar.raw", 3)
+    m = s.mount
+    assert s.processed == 3 and m is not None, s
+    assert (m.source, m.status, m.applied, s.unconfigured) == ("estimated", "ok", True, False), m
+    assert m.height_m is not None and abs(m.height_m - 1.73) < 0.1, m
 
 
 def test_malformed_cdr_gives_error_and_exact_counters(worker, session_to, clouds) -> None:
