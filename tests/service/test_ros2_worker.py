@@ -2,8 +2,7 @@
 
 A PointCloud2 of a real KITTI scan on rmw_zenoh's key gives DetectionsV1 with the ROS header echoed and a
 vision_msgs Detection3DArray with the same boxes; a ROS sensor without settings gets its mount estimated;
-malformed CDR gives ErrorV1 with exact counters; the worker
-declares rmw_zenoh's graph tokens.
+malformed CDR gives ErrorV1 with exact counters; the worker declares rmw_zenoh's graph tokens.
 """
 
 from __future__ import annotations
