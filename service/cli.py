@@ -86,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--static-sensors",
         help="static sharding: serve exactly these sensor ids, comma list (e.g. front,rear)",
     )
+    run.add_argument(
+        "--score-thresh",
+        metavar="SPEC",
+        help="per-class minimum score of the published boxes: 0.3, one per class in class order "
+        "(0.4,0.3,0.3,0.3,0.3) or class:value pairs (0.2,car:0.4) (default: the checkpoint's)",
+    )
     run.add_argument("--membership-key", help="liveliness prefix of the dynamic pool (default fsd/workers)")
     ros = run.add_argument_group("ROS 2 over rmw_zenoh (README, ROS 2)")
     ros.add_argument(
@@ -198,6 +204,7 @@ def _run(args: argparse.Namespace) -> int:
         sharding=args.sharding,
         static_sensors=args.static_sensors,
         membership_key=args.membership_key,
+        score_thresh=args.score_thresh,
         ros2_topics=args.ros2_topics,
         ros2_domain=args.ros2_domain,
         ros2_output_topic=args.ros2_output_topic,

@@ -243,6 +243,12 @@ class WorkerSettings(ZenohSettings):
         "/fsd/detections",
         description="ROS 2 topic of the vision_msgs/msg/Detection3DArray published for each ROS 2 input.",
     )
+    score_thresh: Annotated[str | None, NoDecode] = Field(
+        None,
+        description="Per-class minimum score of the published boxes, on top of the checkpoint's own: one value "
+        "('0.3'), one per class in the model's class order ('0.4,0.3,0.3,0.3,0.3', Autoware style), or "
+        "class:value pairs with an optional bare default ('0.2,car:0.4'); None: the checkpoint's thresholds.",
+    )
 
     @field_validator("static_sensors", mode="before")
     @classmethod
@@ -266,6 +272,44 @@ class WorkerSettings(ZenohSettings):
                 raise ValueError(f"ROS 2 topics {seen[sensor_id]!r} and {topic!r} are the same topic")
             seen[sensor_id] = topic
         return value
+
+    @field_validator("score_thresh", mode="before")
+    @classmethod
+    def _score_thresh_text(cls, value: Any) -> Any:
+        """A number, a list in class order or a class -> value map become the one text form."""
+        if isinstance(value, bool):
+            raise ValueError("score_thresh must be a number, a list or class:value pairs, not a boolean")
+        if isinstance(value, (int, float)):
+            return str(value)
+        if isinstance(value, dict):
+            return ",".join(f"{c}:{v}" for c, v in value.items())
+        if isinstance(value, (list, tuple)):
+            return ",".join(str(v) for v in value)
+        return value
+
+    @field_validator("score_thresh")
+    @classmethod
+    def _score_thresh(cls, value: str | None) -> str | None:
+        """Every value must be a number in [0, 1]; class names and counts are checked against the model's."""
+        if value is None:
+            return None
+        from fsd.structures import score_thresholds
+
+        parts = [p.strip() for p in value.replace(";", ",").split(",") if p.strip()]
+        names = [c.strip() for c, sep, _ in (p.partition(":") for p in parts) if sep]
+        if names:  # a class:value map: its own class names, so only the values are checked here
+            score_thresholds(value, tuple(dict.fromkeys(names)))
+        else:  # one value, or one per class: any count is checked once the model's classes are known
+            score_thresholds(value, ("class",) * max(1, len(parts)))
+        return value
+
+    def score_thresholds(self, class_names: tuple[str, ...]) -> tuple[float, ...] | None:
+        """Per-class thresholds [K] for a model's class names, or None when unset; ValueError names the entry."""
+        if self.score_thresh is None:
+            return None
+        from fsd.structures import score_thresholds
+
+        return score_thresholds(self.score_thresh, class_names)
 
     @field_validator("ros2_output_topic")
     @classmethod

@@ -111,6 +111,7 @@ class Worker:
         self._abandoned = False
         self._ready = threading.Event()
         self._startup_error: BaseException | None = None
+        self._score_thresh: tuple[float, ...] | None = None  # per class of the model; set when it loads
         self._session: zenoh.Session | None = None
         self._subscriber: zenoh.Subscriber | None = None
         self._queryable: zenoh.Queryable | None = None
@@ -493,6 +494,10 @@ class Worker:
                     self.settings.checkpoint, self.settings.device, self.settings.debug_extra_latency_ms
                 )
             self.monitor.model = model_info(self._predictor.detector)
+            try:
+                self._score_thresh = self.settings.score_thresholds(self._predictor.class_names)
+            except ValueError as exc:
+                raise StartupError(f"--score-thresh / FSD_SCORE_THRESH: {exc}") from None
             self._outbox.put(("health", None))
             self._predictor.warm_up(self.settings.warmup_points)
         except BaseException as exc:  # reported to start(), which raises it in the main thread
@@ -579,6 +584,8 @@ class Worker:
             if self._abandoned:  # the drain timed out meanwhile: these clouds were counted as dropped
                 return
             for (sid, item), det in zip(batch, results, strict=True):
+                if self._score_thresh is not None:
+                    det = det.above(self._score_thresh)
                 timing = FrameTimingV1(
                     decode_ms=item.decode_ms,
                     queue_ms=max(0.0, (started_ns - item.received_ns) / 1e6),
