@@ -142,6 +142,19 @@ def build_parser() -> argparse.ArgumentParser:
     echo.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: never)")
     echo.add_argument("--no-health", action="store_true", help="hide health lines")
 
+    view = sub.add_parser(
+        "view", help="live Foxglove view of clouds, boxes, health and latency (WebSocket; --record to MCAP)"
+    )
+    _zenoh_flags(view)
+    view.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default 8765; 0: any)")
+    view.add_argument(
+        "--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1; 0.0.0.0 for all)"
+    )
+    view.add_argument(
+        "--record", type=Path, metavar="FILE.mcap", help="also write every channel to this MCAP file"
+    )
+    view.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: never)")
+
     health = sub.add_parser("health", help="query worker health; exit 0 only when a worker is ready")
     _zenoh_flags(health)
     which = health.add_mutually_exclusive_group()
@@ -250,6 +263,10 @@ def main(argv: list[str] | None = None) -> int:
                 max_points=args.max_points,
                 wait_subscriber_s=args.wait_subscriber_s,
             )
+        if args.command == "view":
+            from service.view import run_view
+
+            return run_view(settings, args.port, args.host, args.record, args.duration)
         if args.command == "echo":
             from service.tools import run_echo
 
