@@ -1,0 +1,240 @@
+"""Shared harness of the service suites (fuzz, overload, soak): a real worker process watched from outside.
+
+The worker is ``python -m service.cli run`` on a free 127.0.0.1 port (peer, multicast scouting off), with
+OMP_NUM_THREADS=1 and its log in a file. This process joins as a peer and records everything the worker
+says: every DetectionsV1 and ErrorV1, and every periodic HealthV1, each checked for the counter identity
+``received == processed + dropped + rejected + not_owned + queue_depth + in_flight``. The worker's RSS is
+read from /proc. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from schemas import DetectionsV1, ErrorV1, HealthV1, SensorStatsV1  # noqa: E402
+from service.demo import free_port  # noqa: E402
+from service.settings import load_client_settings  # noqa: E402
+from service.tools import query_health  # noqa: E402
+from service.transport import open_session  # noqa: E402
+
+#: Real KITTI scans shipped beside the repository (~120k points each, sensor frame, ground at z = -1.73 m).
+KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
+
+
+def machine() -> str:
+    """One line naming the machine: host, cpus, load, python."""
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    return (
+        f"{platform.node()} {platform.machine()}, {os.cpu_count()} cpus (load {load}), "
+        f"python {platform.python_version()}"
+    )
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def make_checkpoint(preset: str, path: Path, fg_cap: int, score_thresh: float | None = None) -> Path:
+    """A seeded random-init checkpoint of preset with the foreground capped (bounded random-init inference).
+
+    score_thresh, when given, replaces every score threshold (0 keeps random-init boxes, so detections hold
+    boxes to compare).
+    """
+    import torch
+
+    from fsd.config import PRESETS
+    from fsd.detector import save_checkpoint
+    from fsd.model.fsd import FSD
+
+    base = PRESETS[preset]
+    cfg = replace(base, grouping=replace(base.grouping, max_fg_per_class=fg_cap, max_groups=min(20, fg_cap)))
+    if score_thresh is not None:
+        cfg = replace(
+            cfg,
+            grouping=replace(cfg.grouping, score_thresh=(score_thresh,) * len(cfg.grouping.score_thresh)),
+            test=replace(cfg.test, score_thresh=score_thresh, max_det=20),
+        )
+    torch.manual_seed(0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, FSD(cfg), preset)
+    return path
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of a process, MiB (VmRSS of /proc/<pid>/status); NaN once it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return float("nan")
+    m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.MULTILINE)
+    return int(m.group(1)) / 1024 if m else float("nan")
+
+
+def identity_holds(s: SensorStatsV1) -> bool:
+    """The counter identity of one sensor at one instant."""
+    return s.received == s.processed + s.dropped + s.rejected + s.not_owned + s.queue_depth + s.in_flight
+
+
+def idle_exact(s: SensorStatsV1) -> bool:
+    """Once idle: received == processed + dropped + rejected + not_owned, nothing queued or in flight."""
+    return (
+        s.queue_depth == 0
+        and s.in_flight == 0
+        and s.received == s.processed + s.dropped + s.rejected + s.not_owned
+    )
+
+
+@dataclass
+class Record:
+    """What the watcher saw, appended from zenoh's callback threads (list.append is atomic)."""
+
+    detections: list[tuple[float, DetectionsV1]] = field(default_factory=list)  # (monotonic s, message)
+    errors: list[ErrorV1] = field(default_factory=list)
+    health: list[HealthV1] = field(default_factory=list)
+    invalid: list[str] = field(default_factory=list)  # outputs that did not validate against the schemas
+    rss: list[tuple[float, float]] = field(default_factory=list)  # (s since start, MiB)
+
+    def health_violations(self) -> int:
+        """Periodic health records in which some sensor broke the counter identity."""
+        return sum(1 for h in self.health if not all(identity_holds(s) for s in h.sensors))
+
+
+class WorkerUnderTest:
+    """A worker child process (``python -m service.cli run``) and a watching peer session."""
+
+    def __init__(self, checkpoint: str, *args: str, log_path: Path, ready_timeout_s: float = 300.0):
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.worker_id = f"suite-{self.port}"
+        self.log_path = log_path
+        env = {k: v for k, v in os.environ.items() if not k.startswith("FSD_") and k != "ZENOH_CONFIG"}
+        env["OMP_NUM_THREADS"] = "1"
+        env["PYTHONPATH"] = str(ROOT)
+        cmd = [sys.executable, "-m", "service.cli", "run", "--listen", self.endpoint]
+        cmd += ["--worker-id", self.worker_id, "--checkpoint", checkpoint, *args]
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(log_path, "w") as log:
+            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        self.t0 = time.monotonic()
+        self.record = Record()
+        self.session = open_session(load_client_settings(connect=[self.endpoint], listen=[]))
+        deadline = time.monotonic() + ready_timeout_s
+        while not any(h.state == "ready" for h in query_health(self.session, self.worker_id, 1.0)):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.proc.kill()
+                raise RuntimeError(f"worker did not become ready:\n{self.log()}")
+        rec = self.record
+        self._subs = [
+            self.session.declare_subscriber("fsd/detections", lambda s: self._keep(s, DetectionsV1)),
+            self.session.declare_subscriber("fsd/errors", lambda s: self._keep(s, ErrorV1)),
+            self.session.declare_subscriber("fsd/health", lambda s: self._keep(s, HealthV1)),
+        ]
+        self._stop_rss = threading.Event()
+        self._rss_thread: threading.Thread | None = None
+        self.exit_code: int | None = None
+        self.rss_ready_mib = rss_mib(self.proc.pid)
+        rec.rss.append((0.0, self.rss_ready_mib))
+
+    def _keep(self, sample, model) -> None:
+        raw = sample.payload.to_bytes()
+        try:
+            msg = model.model_validate_json(raw)
+        except Exception as exc:
+            self.record.invalid.append(f"{model.__name__}: {exc}"[:300])
+            return
+        if isinstance(msg, DetectionsV1):
+            self.record.detections.append((time.monotonic(), msg))
+        elif isinstance(msg, ErrorV1):
+            self.record.errors.append(msg)
+        elif msg.worker_id == self.worker_id:
+            self.record.health.append(msg)
+
+    def sample_rss(self, period_s: float) -> None:
+        """Sample the worker's RSS every period_s on a background thread (until stop())."""
+
+        def loop() -> None:
+            t_start = time.monotonic()
+            while not self._stop_rss.wait(period_s):
+                self.record.rss.append((time.monotonic() - t_start, rss_mib(self.proc.pid)))
+
+        self.record.rss.clear()
+        self.record.rss.append((0.0, rss_mib(self.proc.pid)))
+        self._rss_thread = threading.Thread(target=loop, daemon=True)
+        self._rss_thread.start()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def health(self, timeout_s: float = 5.0) -> HealthV1:
+        replies = query_health(self.session, self.worker_id, timeout_s)
+        if not replies:
+            raise RuntimeError("no health reply")
+        return replies[0]
+
+    def wait_idle(self, expected_received: int, timeout_s: float) -> tuple[HealthV1, bool]:
+        """Poll health until every sensor is idle and the worker has received expected_received messages."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            h = self.health()
+            got = sum(s.received for s in h.sensors)
+            idle = all(s.queue_depth == 0 and s.in_flight == 0 for s in h.sensors)
+            if (idle and got >= expected_received) or time.monotonic() > deadline:
+                return h, idle and got == expected_received
+            time.sleep(0.25)
+
+    def stop(self, timeout_s: float = 60.0) -> int:
+        """SIGTERM, wait for the exit code (killed after timeout_s: then the code is the kill's)."""
+        self._stop_rss.set()
+        if self._rss_thread is not None:
+            self._rss_thread.join(5)
+        time.sleep(0.5)  # the last outputs
+        for sub in self._subs:
+            sub.undeclare()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.exit_code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.exit_code = self.proc.wait(10)
+        self.session.close()
+        return self.exit_code
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def log_problems(self) -> list[str]:
+        """Lines of the worker's log that show an unhandled exception, a callback error or an abort."""
+        pats = ("Traceback", "Exception in", "terminate called", "Error in callback", "panicked", "Fatal")
+        return [line for line in self.log().splitlines() if any(p in line for p in pats)]
+
+
+def pct(values, q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def longest_gaps(
+    detections: list[tuple[float, DetectionsV1]], sensors: list[str], t_start: float, t_end: float
+) -> dict[str, float]:
+    """Per sensor: the longest stretch (s) within [t_start, t_end] without a DetectionsV1 of it."""
+    out = {}
+    for sid in sensors:
+        times = [t_start] + sorted(t for t, d in detections if d.sensor_id == sid) + [t_end]
+        out[sid] = max(b - a for a, b in zip(times, times[1:], strict=False))
+    return out
