@@ -1,4 +1,4 @@
-# FSD detection service on a zenoh router: `docker compose -f deploy/docker-compose.yml up --build`.
+# FSD detection service on a zenoh router: `docker compose -f deploy/docker-compose.yml build`, then `... up`.
 #
 #   router   official zenohd image; user/password authentication + access control (zenoh/router.json5)
 #   fsd      the detection worker, a zenoh client of the router; scale with `--scale fsd=N`
@@ -51,8 +51,11 @@ services:
   fsd:
     # No container_name and no published ports: `--scale fsd=N` starts N identical workers, each with its
     # own worker id (the default id is <hostname>-<pid>, and every replica has its own hostname).
+    # The one image of the deployment is built here; replay and monitor run the same tag (pull_policy:
+    # never), so `docker compose build` builds it once.
     build: *fsd-build
     image: ${DEPLOY_FSD_IMAGE:-fsd-service:latest}
+    pull_policy: build
     init: true
     restart: unless-stopped
     command: ["run"]
@@ -94,8 +97,8 @@ services:
       start_period: 120s
 
   replay:
-    build: *fsd-build
-    image: ${DEPLOY_FSD_IMAGE:-fsd-service:latest}
+    image: ${DEPLOY_FSD_IMAGE:-fsd-service:latest}  # built by the fsd service
+    pull_policy: never
     init: true
     restart: unless-stopped
     command: ["publish", "--source", "sim", "--sensor", "${DEPLOY_REPLAY_SENSOR:-front}", "--rate", "${DEPLOY_REPLAY_RATE_HZ:-2}"]
@@ -112,8 +115,8 @@ services:
       disable: true
 
   monitor:
-    build: *fsd-build
-    image: ${DEPLOY_FSD_IMAGE:-fsd-service:latest}
+    image: ${DEPLOY_FSD_IMAGE:-fsd-service:latest}  # built by the fsd service
+    pull_policy: never
     init: true
     restart: unless-stopped
     command: ["echo"]

@@ -234,3 +234,48 @@ def test_tls_mtls_example_config_works(tmp_path: Path) -> None:
         # Plain TCP to the TLS listener fails as well.
         with pytest.raises(zenoh.ZError):
             zenoh.open(read_config(client_config_path("publisher"), client_overrides(port, timeout_ms=1500)))
+
+
+ROS_CLOUD_KEY = "0/lidar/top/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_test"
+ROS_TOKEN_KEY = "@ros2_lv/0/robotzid/0/1/MP/%/%/lidar%top/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_test"
+
+
+def _ros2_granted_acl() -> dict:
+    """router.json5's ACL with the README's grant: the ros2-* rules for a robot (here the publisher
+    user) and for the workers."""
+    acl = config_json(read_config(ROUTER_CONFIG), "access_control")
+    ros2 = [r["id"] for r in acl["rules"] if r["id"].startswith("ros2-")]
+    assert ros2 == ["ros2-write", "ros2-write-matching", "ros2-read", "ros2-read-delivery"]
+    assert not any(set(ros2) & set(p["rules"]) for p in acl["policies"]), "ROS keys must be off by default"
+    for policy in acl["policies"]:
+        if policy["id"] == "worker-policy":
+            policy["rules"] += ros2
+    acl["policies"].append({"id": "robot-policy", "subjects": ["publishers"], "rules": ros2})
+    return acl
+
+
+@pytest.mark.parametrize("granted", [False, True], ids=["default-deny", "granted"])
+def test_ros2_keys_are_denied_by_default_and_flow_once_granted(granted: bool) -> None:
+    """rmw_zenoh data keys (<domain>/**) and graph tokens (@ros2_lv/<domain>/**) pass only with the grant."""
+    port = free_port()
+    extra = {"access_control": _ros2_granted_acl()} if granted else None
+    data, tokens, sentinel = Recorder(), Recorder(), Recorder()
+    with opened(router_config(ROUTER_CONFIG, port, extra=extra)):
+        with opened(client("worker", port)) as wk, opened(client("publisher", port)) as robot:
+            wk.declare_subscriber("0/lidar/top/**", data)
+            wk.liveliness().declare_subscriber("@ros2_lv/0/**", tokens)
+            wk.declare_subscriber("lidar/sentinel/points", sentinel)
+            token = robot.liveliness().declare_token(ROS_TOKEN_KEY)
+            publisher = robot.declare_publisher(ROS_CLOUD_KEY, congestion_control=BLOCK)
+            assert wait_matching(publisher) is granted
+            publisher.put(b"cdr-cloud")
+            robot.put("lidar/sentinel/points", b"sentinel", congestion_control=BLOCK)
+            assert sentinel.wait_key("lidar/sentinel/points")
+            if granted:
+                assert data.wait_key(ROS_CLOUD_KEY) and tokens.wait_key(ROS_TOKEN_KEY), (
+                    data.keys(),
+                    tokens.keys(),
+                )
+            else:
+                assert data.keys() == [] and tokens.keys() == []
+            token.undeclare()

@@ -180,6 +180,38 @@ def test_docker_compose_config_validates(overlays: list[str], tmp_path: Path) ->
     assert len(targets) == len(set(targets)), f"two secrets mounted at one path: {targets}"
 
 
+def test_compose_builds_one_image_for_every_service() -> None:
+    services = compose_document()["services"]
+    assert [name for name, svc in services.items() if "build" in svc] == ["fsd"]
+    for name in ("replay", "monitor"):
+        assert services[name]["image"] == services["fsd"]["image"], name
+        assert services[name]["pull_policy"] == "never", name
+    gpu = yaml.safe_load((DEPLOY / "docker-compose.gpu.yml").read_text())["services"]
+    assert [name for name, svc in gpu.items() if "build" in svc] == ["fsd"]
+    assert gpu["replay"]["image"] == gpu["monitor"]["image"] == gpu["fsd"]["image"]
+    assert "FSD_DEVICE" not in gpu["fsd"]["environment"]["FSD_DEVICE"], "the GPU device has its own variable"
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose binary not installed")
+def test_gpu_overlay_resolves_cuda_with_the_example_env_file(tmp_path: Path) -> None:
+    """deploy/.env made from env.example, even with FSD_DEVICE=cpu uncommented, leaves the GPU worker on cuda."""
+    env_file = tmp_path / ".env"
+    env_file.write_text((DEPLOY / "env.example").read_text() + "\nFSD_DEVICE=cpu\n")
+    base = ["docker-compose", "--env-file", str(env_file), "-f", str(COMPOSE_FILE)]
+    env = {"PATH": "/usr/bin:/bin"}
+    resolved = {}
+    for name, extra in (("base", []), ("gpu", ["-f", str(DEPLOY / "docker-compose.gpu.yml")])):
+        res = subprocess.run(
+            [*base, *extra, "config"], capture_output=True, text=True, timeout=60, env=env, cwd=ROOT
+        )
+        assert res.returncode == 0, res.stderr
+        resolved[name] = yaml.safe_load(res.stdout)["services"]
+    assert resolved["base"]["fsd"]["environment"]["FSD_DEVICE"] == "cpu"
+    gpu = resolved["gpu"]
+    assert gpu["fsd"]["environment"]["FSD_DEVICE"] == "cuda"
+    assert gpu["fsd"]["image"] == gpu["replay"]["image"] == gpu["monitor"]["image"] == "fsd-service:cuda"
+
+
 def _dockerfile_instructions() -> list[tuple[str, str]]:
     text = (DEPLOY / "Dockerfile").read_text().replace("\\\n", " ")
     out = []
