@@ -1,26 +1,25 @@
 #!/usr/bin/env bash
-# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about 2 hours
+# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about 1.5 hours
 # of training for the shipped model and about 75 for the ablation (run side by side, one torch thread each),
 # then a few minutes of tuning, evaluation and benchmarks. Run from the repository root after `make venv`.
 set -euo pipefail
 BIN=.venv/bin
-STEPS=${STEPS:-3600}
+STEPS=${STEPS:-5000}
 mkdir -p runs docs/metrics
 
-# 1. The shipped model: FSD `cpu` preset on simulated data, seed 0.
+# 1. The shipped model: FSD `cpu` preset (softmax segmentation, metric votes, full heading, NMS'd training
+#    proposals; docs/TRAINING.md) on simulated data, seed 0, one torch thread.
 OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batch-size 2 --num-frames 2000 \
-  --ckpt-every 200 --seed 0 --threads 1 --out runs/cpu_v2
-OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v2/model.pt --data sim --steps 900 --lr 5e-4 --batch-size 2 \
-  --num-frames 2000 --ckpt-every 100 --seed 1 --threads 2 --out runs/cpu_v2_ft
+  --ckpt-every 200 --seed 0 --threads 1 --out runs/cpu_v4
 
 # 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
-$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v2_ft/model.pt --frames 60 \
+$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v4/model.pt --frames 40 \
   --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
 
-# 3. Evaluation on the simulated test split, the inference-time no-correction ablation, real frames.
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 100 --json docs/metrics/fsd_sim_test.json
+# 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
+$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 8 --json docs/metrics/fsd_sim_test_smoke.json
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 100 \
+$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
   --json docs/metrics/fsd_nogc_sim_test.json
 $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/real_frames.json
 $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20

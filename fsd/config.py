@@ -105,9 +105,12 @@ class CorrectionConfig:
     # so stage 2 trains on the proposals it will see. Jittered ground truth is added in both.
     train_mode: Literal["topk", "nms"] = "topk"
     gt_jitter_copies: int = 1  # jittered copies of each ground-truth box added to the training proposals
-    jitter_scaled: bool = (
-        False  # centre jitter as a fraction of the box size (0.1 l, 0.1 w, 0.05 h), else 0.2 m
-    )
+    # centre jitter as a fraction of the box size (0.1 l, 0.1 w, 0.05 h), else 0.2 m
+    jitter_scaled: bool = False
+    # full heading in stage 2: one more output, a "reversed" logit, says whether the object points opposite to
+    # its proposal (SIR2 sees the points in the proposal's own frame, where front and back differ); training
+    # reverses half of the jittered ground-truth proposals so both answers are seen
+    direction: bool = False
 
 
 @dataclass(frozen=True)

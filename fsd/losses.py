@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fsd.model.box_head import direction_loss, encode_box
-from fsd.model.group_correction import decode_residual, encode_residual
+from fsd.model.group_correction import decode_residual, encode_residual, reversed_target
 from fsd.model.seg_vote_head import decode_vote, encode_vote
 from fsd.ops.boxes import iou_3d_aligned
 from fsd.targets import match_proposals
@@ -125,11 +125,18 @@ def correction_losses(
     best_iou, gt_idx = match_proposals(rois.boxes, rois.labels, rois.batch, targets)
     pos_thr = torch.tensor(cfg.correction.pos_iou, device=res.device)[rois.labels]
     pos = (best_iou >= pos_thr) & nonempty & (gt_idx >= 0)
+    out = {}
     if bool(pos.any()):
-        target = encode_residual(targets.boxes[gt_idx[pos]], rois.boxes[pos])
-        res_loss = F.l1_loss(res[pos], target, reduction="sum") / max(1.0, float(pos.sum()))
+        gt = targets.boxes[gt_idx[pos]]
+        target = encode_residual(gt, rois.boxes[pos])
+        res_loss = F.l1_loss(res[pos, :7], target, reduction="sum") / max(1.0, float(pos.sum()))
+        if res.shape[1] >= 8:
+            flip = reversed_target(gt[:, 6], rois.boxes[pos, 6])
+            out["loss_flip"] = w.dir * F.binary_cross_entropy_with_logits(res[pos, 7], flip)
     else:
         res_loss = zero_loss(res)
+        if res.shape[1] >= 8:
+            out["loss_flip"] = zero_loss(res)
     if bool(nonempty.any()):
         # the IoU branch scores the refined box: q from its IoU with the matched ground truth
         refined = decode_residual(res.detach(), rois.boxes)
@@ -141,4 +148,4 @@ def correction_losses(
         iou_loss = soft_bce_with_logits(iou_logits[nonempty], q[nonempty])
     else:
         iou_loss = zero_loss(iou_logits)
-    return {"loss_res": w.res * res_loss, "loss_iou": w.iou * iou_loss}
+    return {"loss_res": w.res * res_loss, "loss_iou": w.iou * iou_loss, **out}

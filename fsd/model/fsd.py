@@ -288,8 +288,11 @@ class FSD(nn.Module):
             else:
                 centre = noise[:, :3] * 0.2 * torch.tensor([1.0, 1.0, 0.5], device=dev)
             size = gt[:, 3:6] * torch.exp(noise[:, 3:6] * 0.05)
+            yaw = gt[:, 6:] + noise[:, 6:] * 0.1
+            if cc.direction:  # half the ground-truth proposals point backwards: the reversed logit sees both
+                yaw = yaw + torch.pi * (torch.rand(len(gt), 1, device=dev) < 0.5)
             jittered = BoxPredictions(
-                torch.cat([gt[:, :3] + centre, size, gt[:, 6:] + noise[:, 6:] * 0.1], 1),
+                torch.cat([gt[:, :3] + centre, size, yaw], 1),
                 torch.ones(len(gt), device=dev),
                 targets.labels.repeat(cc.gt_jitter_copies),
                 targets.box_batch.repeat(cc.gt_jitter_copies),

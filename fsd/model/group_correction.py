@@ -61,12 +61,21 @@ def decode_residual(res: Tensor, rois: Tensor) -> Tensor:
     xy = rois[:, :2] + _rotate_z(res[:, :2] * diag, rois[:, 6])
     z = rois[:, 2:3] + res[:, 2:3] * rois[:, 5:6]
     size = rois[:, 3:6] * torch.exp(res[:, 3:6].clamp(max=3.0))
-    yaw = torch.remainder(rois[:, 6:7] + res[:, 6:7] + torch.pi, 2 * torch.pi) - torch.pi
+    yaw = rois[:, 6:7] + res[:, 6:7]
+    if res.shape[1] >= 8:  # the "reversed" logit of the full heading
+        yaw = torch.where(res[:, 7:8] > 0, yaw + torch.pi, yaw)
+    yaw = torch.remainder(yaw + torch.pi, 2 * torch.pi) - torch.pi
     return torch.cat([xy, z, size, yaw], dim=1)
 
 
+def reversed_target(gt_yaw: Tensor, roi_yaw: Tensor) -> Tensor:
+    """1.0 where the ground truth [R] points opposite to its proposal [R] (more than 90 degrees off), else 0."""
+    return (torch.cos(gt_yaw - roi_yaw) < 0).to(gt_yaw.dtype)
+
+
 class GroupCorrection(nn.Module):
-    """Gather points in enlarged proposals, run SIR2, predict residual [R, 7] and IoU logit [R]."""
+    """Gather points in enlarged proposals, run SIR2, predict residual [R, 7] (+ a reversed logit: [R, 8] when
+    cfg.direction) and IoU logit [R]."""
 
     def __init__(self, point_channels: int, feat_channels: int, cfg: CorrectionConfig, gate: Gate) -> None:
         super().__init__()
@@ -81,7 +90,7 @@ class GroupCorrection(nn.Module):
         )
         self.shared = mlp(self.sir.out_channels, (cfg.head_hidden, cfg.head_hidden))
         self.iou = nn.Linear(cfg.head_hidden, 1)
-        self.res = nn.Linear(cfg.head_hidden, 7)
+        self.res = nn.Linear(cfg.head_hidden, 8 if cfg.direction else 7)
         nn.init.zeros_(self.res.weight)
         nn.init.zeros_(self.res.bias)
 
@@ -94,7 +103,7 @@ class GroupCorrection(nn.Module):
         rois: Tensor,
         roi_batch: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Returns residual [R, 7], IoU logits [R] and the non-empty mask [R] bool.
+        """Returns residual [R, 7 or 8], IoU logits [R] and the non-empty mask [R] bool.
 
         point_feats(idx) gives the features [Q, C] of the points idx [Q] (gathered on demand).
         """

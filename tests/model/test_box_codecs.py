@@ -99,3 +99,19 @@ def test_direction_loss_has_no_bin_boundary():
     # the same small loss for every heading, including the +-pi/2 axis boundary, and large when reversed
     torch.testing.assert_close(per_box_aligned, per_box_aligned[:1].expand(100))
     assert float(per_box_aligned.max()) < 0.01 < 4.9 < float(per_box_opposite.min())
+
+
+def test_reversed_logit_turns_the_refined_box_around():
+    from fsd.model.group_correction import reversed_target
+
+    rois = _random_boxes(40, 5)
+    gt = rois.clone()
+    gt[:20, 6] = rois[:20, 6] + math.pi  # the first half points backwards
+    gt[:, 6] = torch.remainder(gt[:, 6] + math.pi, 2 * math.pi) - math.pi
+    flip = reversed_target(gt[:, 6], rois[:, 6])
+    assert flip[:20].eq(1).all() and flip[20:].eq(0).all()
+    res = torch.cat([encode_residual(gt, rois), (flip * 2 - 1)[:, None]], dim=1)  # [R, 8]
+    back = decode_residual(res, rois)
+    err = torch.remainder(back[:, 6] - gt[:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert err.abs().max() < 1e-6
+    torch.testing.assert_close(back[:, :6], gt[:, :6])

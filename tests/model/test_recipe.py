@@ -165,3 +165,24 @@ def test_config_rejects_per_class_settings_that_do_not_match_the_classes():
         replace(CPU, class_names=(*CPU.class_names, "trailer"))
     with pytest.raises(ValueError, match="correction.pos_iou"):
         replace(CPU, correction=replace(CPU.correction, pos_iou=(0.5,)))
+
+
+def test_stage2_reversed_logit_trains_and_sees_both_directions(small_frames):
+    cfg = replace(RECIPE, correction=replace(RECIPE.correction, direction=True))
+    torch.manual_seed(0)
+    model = FSD(cfg).train()
+    assert model.correction.res.out_features == 8
+    batch, targets = batch_of(small_frames[:2], cfg, step=0)
+    out = model(batch, targets)
+    assert "loss_flip" in out.losses and torch.isfinite(out.losses["loss_flip"])
+    sum(out.losses.values()).backward()
+    assert model.correction.res.weight.grad[7].abs().sum() > 0
+    # half the jittered ground-truth proposals point backwards
+    stage1 = BoxPredictions(
+        torch.zeros(0, 7), torch.zeros(0), torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+    )
+    torch.manual_seed(3)
+    rois = model._select_proposals(stage1, targets)
+    gt = targets.boxes.repeat(cfg.correction.gt_jitter_copies, 1)
+    reversed_share = float((torch.cos(rois.boxes[:, 6] - gt[:, 6]) < 0).float().mean())
+    assert 0.2 < reversed_share < 0.8
