@@ -394,11 +394,11 @@ def main(argv: list[str] | None = None) -> int:
     codes_by_sensor: dict[str, Counter] = {}
     for e in rec.errors:
         codes_by_sensor.setdefault(str(e.sensor_id), Counter())[e.code] += 1
-    dets_by_sensor = Counter(d.sensor_id for _, d in rec.detections)
+    dets_by_sensor = Counter(d.sensor_id for *_, d in rec.detections)
     boxes_by_sensor: Counter = Counter()
-    for _, d in rec.detections:
+    for *_, d in rec.detections:
         boxes_by_sensor[d.sensor_id] += len(d.boxes)
-    leaked = sum(1 for _, d in rec.detections if d.seq >= IMPERSONATION_SEQ)
+    leaked = sum(1 for *_, d in rec.detections if d.seq >= IMPERSONATION_SEQ)
 
     rows: list[dict[str, Any]] = []
     groups = [(cat.name, cat.keys or (f"fz-{cat.name}",), cat.accepted) for cat in cats]
@@ -433,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         for k in ("malformed", "valid", "received", "rejected", "errors", "processed", "dropped", "dets"):
             total[k] += row[k]
-    valid_with_boxes = sum(1 for _, d in rec.detections if d.boxes)
+    valid_with_boxes = sum(1 for *_, d in rec.detections if d.boxes)
     summary: dict[str, Any] = {
         "started": started,
         "machine": machine(),

@@ -102,7 +102,9 @@ def idle_exact(s: SensorStatsV1) -> bool:
 class Record:
     """What the watcher saw, appended from zenoh's callback threads (list.append is atomic)."""
 
-    detections: list[tuple[float, DetectionsV1]] = field(default_factory=list)  # (monotonic s, message)
+    detections: list[tuple[float, int, DetectionsV1]] = field(
+        default_factory=list
+    )  # (monotonic s, wall ns, msg)
     errors: list[ErrorV1] = field(default_factory=list)
     health: list[HealthV1] = field(default_factory=list)
     invalid: list[str] = field(default_factory=list)  # outputs that did not validate against the schemas
@@ -157,7 +159,7 @@ class WorkerUnderTest:
             self.record.invalid.append(f"{model.__name__}: {exc}"[:300])
             return
         if isinstance(msg, DetectionsV1):
-            self.record.detections.append((time.monotonic(), msg))
+            self.record.detections.append((time.monotonic(), time.time_ns(), msg))
         elif isinstance(msg, ErrorV1):
             self.record.errors.append(msg)
         elif msg.worker_id == self.worker_id:
@@ -230,11 +232,177 @@ def pct(values, q: float) -> float:
 
 
 def longest_gaps(
-    detections: list[tuple[float, DetectionsV1]], sensors: list[str], t_start: float, t_end: float
+    detections: list[tuple[float, int, DetectionsV1]], sensors: list[str], t_start: float, t_end: float
 ) -> dict[str, float]:
     """Per sensor: the longest stretch (s) within [t_start, t_end] without a DetectionsV1 of it."""
     out = {}
     for sid in sensors:
-        times = [t_start] + sorted(t for t, d in detections if d.sensor_id == sid) + [t_end]
+        times = [t_start] + sorted(t for t, _, d in detections if d.sensor_id == sid) + [t_end]
         out[sid] = max(b - a for a, b in zip(times, times[1:], strict=False))
     return out
+
+
+def real_sized_frames(files: list[Path] | None, sim_fallback: int = 4) -> tuple[list, str]:
+    """Real-sized clouds in their sensor frame: KITTI scans (~120k points) if present, else sim (~100k).
+
+    Returns (CloudFrame list, description). KITTI scans are published in the Velodyne frame (frame_id
+    'sensor'): the worker is given z_offset 1.73 for each sensor. Simulated benchmark frames are canonical.
+    """
+    import numpy as np
+
+    from service.tools import CloudFrame, file_frames
+
+    paths = files if files is not None else sorted(KITTI_DIR.glob("*.bin"))
+    if paths:
+        frames = file_frames(list(paths), None, "sensor")
+        what = f"{len(frames)} KITTI scans, {int(np.mean([len(f.points) for f in frames]))} points mean"
+        return frames, what
+    from fsd.sim import SimConfig, simulate_frame
+
+    frames = []
+    for i in range(sim_fallback):
+        pts = np.asarray(simulate_frame(i, SimConfig.benchmark()).points, dtype=np.float32)[:, :4]
+        frames.append(CloudFrame(np.ascontiguousarray(pts), "canonical"))
+    return (
+        frames,
+        f"{len(frames)} simulated benchmark frames, {int(np.mean([len(f.points) for f in frames]))} points mean",
+    )
+
+
+@dataclass
+class StreamResult:
+    """One open-loop run: S sensors at rate Hz for duration s against one worker."""
+
+    sensors: int
+    rate_hz: float
+    duration_s: float
+    max_batch: int
+    per_sensor: list[dict]
+    rss: list[tuple[float, float]]
+    rss_ready_mib: float
+    health_records: int
+    health_identity_broken: int
+    exit_code: int | None
+    alive_to_end: bool
+    settled: bool
+    log_problems: list[str]
+    invalid_outputs: list[str]
+    errors_v1: int
+    infer_ms_p50: float
+    infer_ms_max: float
+    batch_size_mean: float
+    publish_s: float
+    log_path: str
+
+    @property
+    def every_sensor_served(self) -> bool:
+        return all(r["processed"] > 0 for r in self.per_sensor)
+
+    @property
+    def counters_exact(self) -> bool:
+        return self.settled and all(r["exact"] and r["received"] == r["sent"] for r in self.per_sensor)
+
+    def rss_growth(self, window: float = 0.2) -> tuple[float, float, float]:
+        """(reference MiB, last MiB, growth): medians of the RSS samples in the window just after warm-up
+        (the 20-40% share of the run) and in the last 20%.
+
+        Medians, not maxima: RSS swings by a few hundred MiB within each batch (the model's activations),
+        so a window's maximum depends on where a sample happened to land in a batch.
+        """
+        import numpy as np
+
+        vals = [v for _, v in self.rss if v == v]
+        if len(vals) < 5:
+            return float("nan"), float("nan"), float("nan")
+        k = max(1, int(len(vals) * window))
+        ref = float(np.median(vals[k : 2 * k]))
+        last = float(np.median(vals[-k:]))
+        return ref, last, last / ref - 1.0
+
+
+def stream_run(
+    checkpoint: str,
+    frames: list,
+    num_sensors: int,
+    rate_hz: float,
+    duration_s: float,
+    max_batch: int,
+    log_path: Path,
+    rss_period_s: float = 0.5,
+    extra_args: tuple[str, ...] = (),
+) -> StreamResult:
+    """Start a worker, publish num_sensors x rate_hz clouds for duration_s (BLOCK), drain, stop, report."""
+    import json
+
+    import numpy as np
+
+    from service.tools import publish_clouds
+
+    sensors = [f"s{i}" for i in range(num_sensors)]
+    args = ["--sharding", "static", "--max-batch", str(max_batch), *extra_args]
+    if any(f.frame_id == "sensor" for f in frames):
+        args += ["--sensors", json.dumps([{"sensor_id": sid, "z_offset": 1.73} for sid in sensors])]
+    w = WorkerUnderTest(checkpoint, *args, log_path=log_path)
+    try:
+        w.sample_rss(rss_period_s)
+        count = max(1, int(round(duration_s * rate_hz)))
+        by_sensor = {
+            sid: frames[i % len(frames) :] + frames[: i % len(frames)] for i, sid in enumerate(sensors)
+        }
+        t0 = time.monotonic()
+        report = publish_clouds(w.session, by_sensor, rate_hz, count, wait_subscriber_s=10, log=None)
+        t1 = time.monotonic()
+        total = sum(report.sent.values())
+        h, settled = w.wait_idle(total, 300) if w.alive() else (None, False)
+        t_end = time.monotonic()
+        time.sleep(1.5)
+        alive = w.alive()
+    except BaseException:
+        w.stop()
+        raise
+    code = w.stop()
+    rec = w.record
+    stats = {s.sensor_id: s for s in h.sensors} if h is not None else {}
+    gaps = longest_gaps(rec.detections, sensors, t0, t_end)
+    per_sensor = []
+    for sid in sensors:
+        s = stats.get(sid)
+        ages = [(wall - d.stamp_ns) / 1e6 for _, wall, d in rec.detections if d.sensor_id == sid]
+        per_sensor.append(
+            {
+                "sensor": sid,
+                "sent": report.sent[sid],
+                "received": s.received if s else 0,
+                "processed": s.processed if s else 0,
+                "dropped": s.dropped if s else 0,
+                "rejected": s.rejected if s else 0,
+                "detections": len(ages),
+                "longest_gap_s": round(gaps[sid], 2),
+                "age_ms_p50": round(pct(ages, 50), 1),
+                "exact": bool(s is not None and idle_exact(s) and len(ages) == s.processed),
+            }
+        )
+    infer = [d.timing.infer_ms for _, _, d in rec.detections]
+    sizes = [d.timing.batch_size for _, _, d in rec.detections]
+    return StreamResult(
+        sensors=num_sensors,
+        rate_hz=rate_hz,
+        duration_s=duration_s,
+        max_batch=max_batch,
+        per_sensor=per_sensor,
+        rss=list(rec.rss),
+        rss_ready_mib=w.rss_ready_mib,
+        health_records=len(rec.health),
+        health_identity_broken=rec.health_violations(),
+        exit_code=code,
+        alive_to_end=alive,
+        settled=settled,
+        log_problems=w.log_problems(),
+        invalid_outputs=list(rec.invalid),
+        errors_v1=len(rec.errors),
+        infer_ms_p50=pct(infer, 50),
+        infer_ms_max=max(infer) if infer else float("nan"),
+        batch_size_mean=float(np.mean(sizes)) if sizes else float("nan"),
+        publish_s=t1 - t0,
+        log_path=str(log_path),
+    )
