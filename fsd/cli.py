@@ -31,6 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--init",
         help="fine-tune: start from this checkpoint's weights and architecture (new optimiser and LR schedule)",
     )
+    tr.add_argument(
+        "--train-only", default=None, help="train only this module (e.g. correction.flip); the rest is frozen"
+    )
+    tr.add_argument(
+        "--stage2-direction",
+        action="store_true",
+        help="add group correction's reversed-heading head (correction.direction); with --init it starts untrained",
+    )
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 

@@ -107,9 +107,9 @@ class CorrectionConfig:
     gt_jitter_copies: int = 1  # jittered copies of each ground-truth box added to the training proposals
     # centre jitter as a fraction of the box size (0.1 l, 0.1 w, 0.05 h), else 0.2 m
     jitter_scaled: bool = False
-    # full heading in stage 2: one more output, a "reversed" logit, says whether the object points opposite to
-    # its proposal (SIR2 sees the points in the proposal's own frame, where front and back differ); training
-    # reverses half of the jittered ground-truth proposals so both answers are seen
+    # full heading in stage 2: a "reversed" logit says whether the object points opposite to its proposal, from
+    # the proposal's front-to-back height profile (a car's cabin stands behind its hood) and SIR2's features;
+    # training reverses half of the jittered ground-truth proposals so both answers are seen
     direction: bool = False
 
 

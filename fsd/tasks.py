@@ -36,6 +36,10 @@ def run_train(args):
         factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
     elif args.variant:
         cfg = cfg.with_variant(args.variant)
+    if getattr(args, "stage2_direction", False):
+        from dataclasses import replace
+
+        cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -46,6 +50,7 @@ def run_train(args):
         augment=not args.no_augment,
         init=getattr(args, "init", None),
         step_offset=step_offset,
+        train_only=getattr(args, "train_only", None),
         extra={"preset": args.preset, "variant": args.variant or cfg.variant},
     )
     source = SimTrainSource(args.num_frames, augment=tcfg.augment)

@@ -48,6 +48,9 @@ class TrainConfig:
         None  # start from this checkpoint's weights (a fine-tune: fresh optimiser and schedule)
     )
     step_offset: int = 0  # the foreground warm-up/buffer schedule counts from this step (a fine-tune's start)
+    # train only the parameters under this module path (e.g. "correction.flip"); the rest is frozen and runs in
+    # eval mode (BatchNorm statistics kept); with init, only modules under it may be missing from the checkpoint
+    train_only: str | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -72,11 +75,51 @@ def frames_to_batch(frames: Sequence[Frame], cfg: FSDConfig, device, step: int, 
     return batch, targets
 
 
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def load_init(model: nn.Module, state: dict, train_only: str | None) -> None:
+    """Load a fine-tune's starting weights: strict, except that modules under train_only may be new."""
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # shape mismatches raise even when not strict
+        raise ValueError(f"--init checkpoint does not match the model: {err}") from err
+    bad = [k for k in missing if not (train_only and _under(k, train_only))]
+    if bad or unexpected:
+        raise ValueError(
+            f"--init checkpoint does not match the model: missing {bad}, unexpected {list(unexpected)}"
+        )
+
+
+def freeze_except(model: nn.Module, prefix: str) -> None:
+    """requires_grad only for parameters under the module path prefix; raises if there are none."""
+    trainable = 0
+    for name, p in model.named_parameters():
+        p.requires_grad_(_under(name, prefix))
+        trainable += int(p.requires_grad)
+    if trainable == 0:
+        raise ValueError(f"train_only={prefix!r} names no parameter of the model")
+
+
+def set_frozen_eval(model: nn.Module, prefix: str) -> None:
+    """Eval mode (no dropout, BatchNorm statistics kept) for every submodule outside prefix; the root stays in
+    training mode, so the forward still takes the training paths (targets, proposals, losses)."""
+    for name, module in model.named_modules():
+        if name and not _under(name, prefix):
+            module.eval()
+    for name, module in model.named_modules():
+        if name and _under(name, prefix):
+            module.train()
+
+
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     """No weight decay on norms and biases."""
     decay: list[nn.Parameter] = []
     no_decay: list[nn.Parameter] = []
     for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
         (no_decay if p.ndim <= 1 or "norm" in name else decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
@@ -130,7 +173,9 @@ def train(
     model = (model_factory or FSD)(cfg).to(device)
     if tcfg.init:
         init = torch.load(tcfg.init, map_location=device, weights_only=False)
-        model.load_state_dict(init["model"])  # strict: the init checkpoint must be this architecture
+        load_init(model, init["model"], tcfg.train_only)
+    if tcfg.train_only:
+        freeze_except(model, tcfg.train_only)
     opt = torch.optim.AdamW(param_groups(model, tcfg.weight_decay), lr=tcfg.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt,
@@ -166,6 +211,8 @@ def train(
     writer = _tensorboard(out) if rank == 0 else None
     bar = ProgressBar(tcfg.steps, progress and rank == 0)
     net.train()
+    if tcfg.train_only:
+        set_frozen_eval(model, tcfg.train_only)
     t_start = time.time()
     step = start
     for step in range(start + 1, tcfg.steps + 1):

@@ -81,3 +81,30 @@ def test_fine_tune_starts_from_init_weights_and_offsets_the_schedule(tmp_path, o
     assert all(torch.equal(a[k], b[k]) for k in a if "running" not in k and "num_batches" not in k)
     assert seen == [3, 4]  # the foreground schedule continues after the init run's 2 steps
     assert torch.load(out, weights_only=False)["total_steps"] == 4
+
+
+def test_train_only_a_new_head_keeps_every_other_weight_and_statistic(tmp_path, one_thread):
+    source = SimTrainSource(2, SIM, augment=False)
+    first = train(
+        CFG, source, tmp_path / "a", TrainConfig(steps=2, batch_size=1, num_frames=2), progress=False
+    )
+    with_head = replace(CFG, correction=replace(CFG.correction, direction=True))
+    base = _weights(first)
+    tune = TrainConfig(
+        steps=3,
+        batch_size=1,
+        num_frames=2,
+        lr=1e-2,
+        init=str(first),
+        step_offset=2,
+        train_only="correction.flip",
+    )
+    out = _weights(train(with_head, source, tmp_path / "b", tune, progress=False))
+    new = [k for k in out if k not in base]
+    assert new and all(k.startswith("correction.flip.") for k in new)
+    for k, v in base.items():  # weights and BatchNorm/LayerNorm statistics outside the head are untouched
+        assert torch.equal(v, out[k]), k
+    # a model whose missing weights are outside the trained module is refused
+    wider = replace(with_head, sir=replace(with_head.sir, direction=not with_head.sir.direction))
+    with pytest.raises(ValueError, match="does not match"):
+        train(wider, source, tmp_path / "c", tune, progress=False)

@@ -16,6 +16,7 @@ from fsd.config import CorrectionConfig
 from fsd.model.layers import mlp
 from fsd.model.sir import SIR, Gate
 from fsd.ops.boxes import points_in_boxes_pairs
+from fsd.ops.segment import segment_count, segment_max
 
 GEOMETRY_CHANNELS = 13
 
@@ -90,9 +91,11 @@ class GroupCorrection(nn.Module):
         )
         self.shared = mlp(self.sir.out_channels, (cfg.head_hidden, cfg.head_hidden))
         self.iou = nn.Linear(cfg.head_hidden, 1)
-        self.res = nn.Linear(cfg.head_hidden, 8 if cfg.direction else 7)
+        self.res = nn.Linear(cfg.head_hidden, 7)
         nn.init.zeros_(self.res.weight)
         nn.init.zeros_(self.res.bias)
+        if cfg.direction:
+            self.flip = ReversedHead(cfg.head_hidden)
 
     def forward(
         self,
@@ -119,4 +122,42 @@ class GroupCorrection(nn.Module):
         _, group_feats = self.sir(raw, point_feats(pidx), geom, ridx, num_rois)  # [R, L*2W]
         h = self.shared(group_feats)  # [R, H]
         nonempty = torch.bincount(ridx, minlength=num_rois) > 0  # [R]
-        return self.res(h), self.iou(h).squeeze(1), nonempty
+        res = self.res(h)  # [R, 7]
+        if self.cfg.direction:
+            local = geom[:, :3] / self.cfg.geometry_scale  # [Q, 3] metres in the proposal's frame
+            profile = height_profile(local, rois[ridx].detach(), ridx, num_rois, self.flip.bins)  # [R, 2B]
+            res = torch.cat([res, self.flip(profile, h.detach())[:, None]], dim=1)  # [R, 8]
+        return res, self.iou(h).squeeze(1), nonempty
+
+
+def height_profile(local: Tensor, boxes: Tensor, ids: Tensor, num_rois: int, bins: int) -> Tensor:
+    """Front-to-back shape of each proposal [R, 2 * bins]: per length bin, the highest point (as a fraction of
+    the height, -1 when empty) and log(1 + points).
+
+    local: [Q, 3] point coordinates in their proposal's frame (x along the heading), boxes [Q, 7] the points'
+    proposals, ids [Q] the proposal index. A car's cabin stands behind a long hood: the profile shows which end
+    is the front.
+    """
+    u = local[:, 0] / boxes[:, 3] + 0.5  # [Q] 0 at the back face, 1 at the front
+    b = (u * bins).floor().long().clamp_(0, bins - 1)  # [Q]
+    zn = local[:, 2] / boxes[:, 5]  # [Q]
+    key = ids * bins + b  # [Q]
+    top = segment_max(zn[:, None], key, num_rois * bins)[:, 0]  # [R*B]
+    n = segment_count(key, num_rois * bins)  # [R*B]
+    top = torch.where(n > 0, top, torch.full_like(top, -1.0))
+    count = torch.log1p(n.to(local.dtype))  # [R*B]
+    return torch.cat([top.view(num_rois, bins), count.view(num_rois, bins)], dim=1)  # [R, 2B]
+
+
+class ReversedHead(nn.Module):
+    """The stage-2 "reversed" logit of the full heading: MLP over the height profile and SIR2's pooled features
+    (detached, so the direction never bends the residual and IoU features)."""
+
+    def __init__(self, feat_channels: int, bins: int = 10, hidden: int = 64) -> None:
+        super().__init__()
+        self.bins = bins
+        self.mlp = mlp(2 * bins + feat_channels, (hidden, hidden))
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, profile: Tensor, feats: Tensor) -> Tensor:
+        return self.out(self.mlp(torch.cat([profile, feats], dim=1))).squeeze(1)  # [R]

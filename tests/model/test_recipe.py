@@ -171,12 +171,12 @@ def test_stage2_reversed_logit_trains_and_sees_both_directions(small_frames):
     cfg = replace(RECIPE, correction=replace(RECIPE.correction, direction=True))
     torch.manual_seed(0)
     model = FSD(cfg).train()
-    assert model.correction.res.out_features == 8
+    assert model.correction.res.out_features == 7
     batch, targets = batch_of(small_frames[:2], cfg, step=0)
     out = model(batch, targets)
     assert "loss_flip" in out.losses and torch.isfinite(out.losses["loss_flip"])
     sum(out.losses.values()).backward()
-    assert model.correction.res.weight.grad[7].abs().sum() > 0
+    assert model.correction.flip.out.weight.grad.abs().sum() > 0
     # half the jittered ground-truth proposals point backwards
     stage1 = BoxPredictions(
         torch.zeros(0, 7), torch.zeros(0), torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
@@ -186,3 +186,21 @@ def test_stage2_reversed_logit_trains_and_sees_both_directions(small_frames):
     gt = targets.boxes.repeat(cfg.correction.gt_jitter_copies, 1)
     reversed_share = float((torch.cos(rois.boxes[:, 6] - gt[:, 6]) < 0).float().mean())
     assert 0.2 < reversed_share < 0.8
+
+
+def test_height_profile_shows_which_end_is_the_front():
+    from fsd.model.group_correction import height_profile
+
+    # a 4 m car seen in its own frame: a low hood over the front 30%, the cabin behind it
+    x = torch.linspace(-1.95, 1.95, 40)
+    z = torch.where(
+        x > 0.8, torch.tensor(-0.2), torch.tensor(0.7)
+    )  # hood top vs roof, relative to the centre
+    local = torch.stack([x, torch.zeros(40), z], dim=1)
+    box = torch.tensor([[0.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]]).expand(40, 7)
+    prof = height_profile(local, box, torch.zeros(40, dtype=torch.long), 1, 10)
+    assert prof.shape == (1, 20)
+    top = prof[0, :10]
+    assert bool((top[:7] > 0.4).all()) and bool((top[8:] < 0).all())  # tall at the back, low at the front
+    empty = height_profile(local[:0], box[:0], torch.zeros(0, dtype=torch.long), 2, 10)
+    assert bool((empty[:, :10] == -1).all()) and bool((empty[:, 10:] == 0).all())
