@@ -13,7 +13,7 @@ import time
 
 import pytest
 import zenoh
-from conftest import ROOT, clean_env, free_port
+from service_helpers import ROOT, clean_env, free_port
 
 from schemas import BoxV1, DetectionsV1, FrameTimingV1, ModelInfoV1
 from service.client import DetectionsClient, on_detections

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import start_worker
+from service_helpers import start_worker
 from test_worker import Outputs, cloud_publisher, settle
 
 from schemas import DetectionsV1, HealthV1

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, WorkerProcess, clean_env, free_port
+from service_helpers import ROOT, WorkerProcess, clean_env, free_port
 
 from schemas import DetectionsV1, HealthV1
 from service.codec import encode_cloud

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_port
+from service_helpers import free_port
 
 from schemas import DetectionsV1
 from service import cli

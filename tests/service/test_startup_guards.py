@@ -11,7 +11,7 @@ import io
 
 import numpy as np
 import pytest
-from conftest import free_port
+from service_helpers import free_port
 from test_accounting import _errors, _good, _send, _stats
 
 from service import cli

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, clean_env, free_port
+from service_helpers import ROOT, clean_env, free_port
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")

@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, WorkerProcess, clean_env, free_port, start_worker
+from service_helpers import ROOT, WorkerProcess, clean_env, free_port, start_worker
 
 from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1
 from service.codec import encode_cloud
