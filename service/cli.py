@@ -181,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--port", type=int, help="loopback port for the worker (default: a free one)")
     demo.add_argument("--quiet", action="store_true", help="print only the summary")
+    demo.add_argument(
+        "--view", type=int, default=None, metavar="PORT", help="also serve the Foxglove live view"
+    )
     return parser
 
 
@@ -243,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_points=args.max_points,
                 port=args.port,
                 quiet=args.quiet,
+                view_port=args.view,
             )
         from service.settings import load_client_settings
 

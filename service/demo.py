@@ -8,6 +8,7 @@ frames in/out, drops, detections per class and latency percentiles.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -78,8 +79,12 @@ def run_demo(
     quiet: bool = False,
     ready_timeout_s: float = 300.0,
     extra_worker_args: tuple[str, ...] = (),
+    view_port: int | None = None,
 ) -> int:
-    """Run the demo; prints the summary and returns 0 when detections came back and the worker exited 0."""
+    """Run the demo; prints the summary and returns 0 when detections came back and the worker exited 0.
+
+    view_port: also serve the Foxglove live view (service/view.py) on this port while the demo runs.
+    """
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     worker_id = f"demo-{os.getpid()}"
@@ -96,7 +101,19 @@ def run_demo(
     summary = DemoSummary()
     try:
         settings = load_client_settings(mode="peer", connect=[endpoint], listen=[], zenoh_config=None)
-        with _open_when_listening(settings, worker, port, ready_timeout_s) as session:
+        with (
+            _open_when_listening(settings, worker, port, ready_timeout_s) as session,
+            contextlib.ExitStack() as view_stack,
+        ):
+            if view_port is not None:
+                from service.view import LiveView
+
+                view = view_stack.enter_context(LiveView(session, port=view_port))
+                print(
+                    f"fsd-service demo: Foxglove live view on ws://127.0.0.1:{view.port}",
+                    file=log,
+                    flush=True,
+                )
             listener = OutputListener(session)
             deadline = time.monotonic() + ready_timeout_s
             while True:

@@ -404,6 +404,8 @@ def test_demo_runs_end_to_end_and_exits_zero(checkpoint) -> None:
         "4",
         "--max-points",
         "4000",
+        "--view",
+        "0",
     ]
     cmd += ["--checkpoint", str(checkpoint), "--quiet"]
     res = subprocess.run(cmd, cwd=ROOT, env=clean_env(), capture_output=True, text=True, timeout=240)
@@ -415,3 +417,6 @@ def test_demo_runs_end_to_end_and_exits_zero(checkpoint) -> None:
     dropped = int(text.split("dropped")[1].split()[0])
     assert frames_in == 4 and frames_out >= 1 and frames_out + dropped == frames_in
     assert "worker exit code 0" in text and "detections" in text
+    # the demo served the Foxglove live view on a real port while it ran
+    port = int(res.stderr.split("Foxglove live view on ws://127.0.0.1:")[1].split()[0])
+    assert port > 0
