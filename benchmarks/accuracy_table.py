@@ -36,16 +36,24 @@ def model_row(name: str, metrics: dict) -> str:
     return f"| {name} | " + " | ".join(cells) + " |"
 
 
+def heading(entry: dict, key: str) -> str:
+    """A heading share of a class entry in %, or '-' (metrics written before heading stats existed)."""
+    value = (entry.get("heading") or {}).get(key)
+    return "-" if value is None else pct(value)
+
+
 def per_class(metrics: dict) -> list[str]:
     rows = [
-        "| class | num_gt | 3D@0.25 | 3D@0.5 | 3D@0.7 | BEV@0.5 | centre AP (AV2-style) |",
-        "|---|---|---|---|---|---|---|",
+        "| class | num_gt | 3D@0.25 | 3D@0.5 | 3D@0.7 | BEV@0.5 | centre AP (AV2-style) | heading < 30 deg "
+        "| flipped > 150 deg |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for cls, m in metrics["classes"].items():
         a3, ab = m["ap_3d"], m["ap_bev"]
         rows.append(
             f"| {cls} | {m['num_gt']} | {pct(a3['0.25'])} | {pct(a3['0.5'])} | {pct(a3['0.7'])} | "
-            f"{pct(ab['0.5'])} | {pct(m['ap_center'])} |"
+            f"{pct(ab['0.5'])} | {pct(m['ap_center'])} | {heading(m, 'within_30deg')} | "
+            f"{heading(m, 'flipped_150deg')} |"
         )
     return rows
 
