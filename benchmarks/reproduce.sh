@@ -12,8 +12,13 @@ mkdir -p runs docs/metrics
 OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batch-size 2 --num-frames 2000 \
   --ckpt-every 200 --seed 0 --threads 1 --out runs/cpu_v4
 
+# 1b. The stage-2 reversed-heading head on the frozen detector (docs/TRAINING.md: the shipped head took the same
+#     number of head steps, started on an earlier checkpoint of this run and grafted; this is the plain route).
+OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v4/model.pt --stage2-direction --train-only correction.flip \
+  --steps 2500 --lr 2e-3 --ckpt-every 500 --seed 3 --threads 2 --out runs/cpu_v4_flip
+
 # 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
-$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v4/model.pt --frames 40 \
+$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v4_flip/model.pt --frames 40 \
   --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
