@@ -13,6 +13,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+#: The real LiDAR fixtures (tests that use them skip when ../shared is absent).
+REAL_DIR = (ROOT / ".." / "shared" / "data" / "real").resolve()
+KITTI_SCAN = REAL_DIR / "kitti" / "training" / "velodyne" / "000000.bin"
 
 
 CLOUD_POINTS = 5000

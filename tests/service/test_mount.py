@@ -14,14 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from service_helpers import start_worker
+from service_helpers import REAL_DIR, start_worker
 from test_worker import Outputs, cloud_publisher, settle
 
 from schemas import DetectionsV1, HealthV1
 from service import cli
 from service.codec import encode_cloud
 
-REAL_DIR = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real").resolve()
 NUS = "nuscenes/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
 AV2_LIDAR = "av2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/sensors/lidar"
 XYZI = ("x", "y", "z", "intensity")

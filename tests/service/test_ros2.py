@@ -7,25 +7,14 @@ from __future__ import annotations
 
 import math
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
+from service_helpers import KITTI_SCAN
 
 from schemas.messages import SENSOR_ID_PATTERN
 from service import ros2
 from service.codec import CloudRejected, CodecLimits
-
-KITTI_SCAN = (
-    Path(__file__).resolve().parents[2]
-    / ".."
-    / "shared"
-    / "data"
-    / "real"
-    / "kitti"
-    / "training"
-    / "velodyne"
-).resolve() / "000000.bin"
 
 STAMP_NS = 1_700_000_000_123_456_789
 # PointField datatypes (sensor_msgs/msg/PointField constants)

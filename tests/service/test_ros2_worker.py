@@ -10,26 +10,16 @@ from __future__ import annotations
 import json
 import queue
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from service_helpers import KITTI_SCAN
 
 from schemas import DetectionsV1, ErrorV1
 from service import ros2
 from service.tools import query_health
 
-KITTI_SCAN = (
-    Path(__file__).resolve().parents[2]
-    / ".."
-    / "shared"
-    / "data"
-    / "real"
-    / "kitti"
-    / "training"
-    / "velodyne"
-).resolve() / "000000.bin"
 STAMP_NS = 1_700_000_000_123_456_789
 FLOAT32 = 7
 TOPIC, BAD_TOPIC, RAW_TOPIC = "/lidar/top", "/lidar/bad", "/lidar/raw"  # raw: no --sensors entry
