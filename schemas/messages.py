@@ -38,7 +38,8 @@ MountSource = Literal["settings", "estimated", "off"]
 #: State of a sensor's mount: ``ok`` (the transform is applied), ``pending`` (too few clouds yet),
 #: ``unstable`` (the ground plane moves between clouds), ``no_ground`` (too few ground points),
 #: ``above_sensor`` (the lowest plane is above the sensor, e.g. clouds already canonical), ``tilt_limit``
-#: (tilted beyond the limit), ``off`` (estimation turned off). Only ``ok`` is applied; the rest use the identity.
+#: (tilted beyond the limit), ``off`` (estimation turned off). Only ``ok`` is applied; on the rest a sensor
+#: keeps its last ok estimate applied (``MountV1.held``), or the identity before its first.
 MountStatus = Literal["ok", "pending", "unstable", "no_ground", "above_sensor", "tilt_limit", "off"]
 
 #: Why a message was rejected. ``decode``: not a msgpack map; ``schema``: a field is missing, mistyped or
@@ -175,14 +176,24 @@ class MountV1(_Wire):
     """How one sensor's clouds reach the canonical frame (ground at z = 0, level, intensity in [0, 1]).
 
     For ``source == "estimated"`` the values are the worker's estimate from the sensor's own clouds (a
-    ground-plane fit over a window of clouds): applied only when ``status == "ok"``. For ``"settings"`` they
-    are read from the matching per-sensor entry; for ``"off"`` nothing is estimated (identity).
+    ground-plane fit over a window of clouds), applied when ``status == "ok"``. A later estimate that is not
+    ok does not undo an ok one: ``held`` is True, ``status`` and ``reason`` say what the latest estimate
+    found, and the values (height to ground points) are those of the last ok estimate, still applied. Before
+    a sensor's first ok estimate the identity is used. For ``"settings"`` the values are read from the
+    matching per-sensor entry; for ``"off"`` nothing is estimated (identity).
     """
 
     source: MountSource = Field(description="settings (explicit entry), estimated (from the clouds) or off.")
-    status: MountStatus = Field(description="ok (applied), or why the identity is used instead.")
+    status: MountStatus = Field(
+        description="ok (applied), or why the latest estimate is not applied (see held for what is used)."
+    )
     reason: str = Field(description="Why the status is not ok, in words a user can act on; empty when ok.")
     applied: bool = Field(description="True when this transform moves the sensor's clouds into the model.")
+    held: bool = Field(
+        False,
+        description="True when the latest estimate is not ok and the last ok estimate's transform is still "
+        "applied (its values are reported); False otherwise.",
+    )
     height_m: float | None = Field(
         None, description="Sensor height above the ground (the z lift), metres; None when no plane was found."
     )
@@ -196,7 +207,9 @@ class MountV1(_Wire):
         gt=0.0, description="Divisor bringing the sensor's intensity into [0, 1] (1, 255 or 65535)."
     )
     confidence: float = Field(
-        ge=0.0, le=1.0, description="Confidence of the estimate in [0, 1]; 1 for settings, 0 when not ok."
+        ge=0.0,
+        le=1.0,
+        description="Confidence of the estimate in [0, 1]; 1 for settings, 0 when not applied.",
     )
     num_clouds: int = Field(ge=0, description="Clouds the estimate rests on (0 for settings or off).")
     num_ground_points: int = Field(

@@ -72,7 +72,11 @@ def _finite(value: float, digits: int) -> float | None:
 
 
 def mount_message(mount: SensorMount) -> MountV1:
-    """MountV1 of one sensor's mounting state: the settings entry, the latest estimate, or estimation off."""
+    """MountV1 of one sensor's mounting state: the settings entry, the latest estimate, or estimation off.
+
+    While held (the latest estimate not ok after an ok one) status and reason are the latest estimate's and the
+    values are the last ok estimate's: the transform still applied.
+    """
     if mount.source == "settings" and mount.entry is not None:
         tf = mount.entry.transform()  # [4, 4] canonical_from_sensor; ZYX angles of its rotation
         return MountV1(
@@ -103,16 +107,19 @@ def mount_message(mount: SensorMount) -> MountV1:
             num_clouds=0,
             num_ground_points=0,
         )
+    # held: the latest estimate's status and reason, the values of the last ok one (what is applied)
+    used = est if est.ok or mount.last_ok is None else mount.last_ok
     return MountV1(
         source="estimated",
         status=est.status,
         reason=est.reason,
-        applied=est.ok,
-        height_m=_finite(est.height, 4),
-        roll_deg=_finite(np.degrees(est.roll), 3),
-        pitch_deg=_finite(np.degrees(est.pitch), 3),
-        intensity_scale=float(est.intensity_scale),
-        confidence=round(min(1.0, max(0.0, float(est.confidence))), 3),
-        num_clouds=int(est.num_clouds),
-        num_ground_points=int(est.num_ground_points),
+        applied=mount.applied,
+        held=mount.held,
+        height_m=_finite(used.height, 4),
+        roll_deg=_finite(np.degrees(used.roll), 3),
+        pitch_deg=_finite(np.degrees(used.pitch), 3),
+        intensity_scale=float(used.intensity_scale),
+        confidence=round(min(1.0, max(0.0, float(used.confidence))), 3),
+        num_clouds=int(used.num_clouds),
+        num_ground_points=int(used.num_ground_points),
     )

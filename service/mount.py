@@ -4,9 +4,10 @@ An explicit per-sensor settings entry always wins. A sensor without one gets a `
 (``fsd.data.calibrate``: ground plane -> height, roll, pitch; intensity range) fed with its own clouds in
 the sensor frame, decimated to ``calibrate_max_points``: every cloud until the estimate is "ok" (or its
 window is full), then one cloud per ``calibrate_period_s`` to notice a sensor that moved. Only an "ok"
-estimate is applied; any other status (pending, unstable, no ground, ...) is reported and the identity
-is used. With ``calibrate`` off such a sensor uses the identity. Runs on the predictor thread only
-(DESIGN.md house rule 9); not thread-safe.
+estimate is applied; any other status (pending, unstable, no ground, ...) is reported, and the sensor keeps
+the transform of its last ok estimate ("held") or, before its first ok estimate, the identity. A new ok
+estimate replaces the held one. With ``calibrate`` off such a sensor uses the identity. Runs on the
+predictor thread only (DESIGN.md house rule 9); not thread-safe.
 """
 
 from __future__ import annotations
@@ -53,13 +54,19 @@ class SensorMount:
     entry: SensorSettings | None = None  # the matching settings entry (source "settings")
     calibrator: MountCalibrator | None = None  # source "estimated"
     estimate: MountEstimate | None = None  # the calibrator's latest window estimate
+    last_ok: MountEstimate | None = None  # the latest ok estimate: its transform is the one applied
     fitted: int = 0  # clouds fed to the calibrator so far
     last_fit_s: float = float("-inf")  # time.monotonic() of the last fit
 
     @property
     def applied(self) -> bool:
-        """Whether the transform in use moves the clouds (settings, or an ok estimate)."""
-        return self.source == "settings" or (self.estimate is not None and self.estimate.ok)
+        """Whether the transform in use moves the clouds (settings, or an ok estimate, current or held)."""
+        return self.source == "settings" or self.last_ok is not None
+
+    @property
+    def held(self) -> bool:
+        """Whether the latest estimate is not ok while the last ok estimate's transform stays applied."""
+        return self.last_ok is not None and self.estimate is not None and not self.estimate.ok
 
     @property
     def status(self) -> str:
@@ -129,11 +136,10 @@ class SensorMounts:
                 fitted = True
                 mount.last_fit_s = now_s
                 est = mount.estimate = cal.estimate()
-                mount.transform = (
-                    SensorTransform(est.canonical_from_sensor, 1.0 / est.intensity_scale)
-                    if est.ok
-                    else IDENTITY
-                )
+                if est.ok:  # a new ok estimate replaces the applied (or held) one
+                    mount.last_ok = est
+                    mount.transform = SensorTransform(est.canonical_from_sensor, 1.0 / est.intensity_scale)
+                # not ok: the last ok estimate's transform stays (held), the identity before any
         if (first or fitted) and self.on_update is not None:
             self.on_update(sensor_id, key, mount, first or mount.status != before)
         return mount.transform

@@ -20,7 +20,7 @@ from typing import Literal, TextIO
 import numpy as np
 import zenoh
 
-from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1
+from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1, MountV1
 from service.codec import encode_cloud
 from service.settings import ClientSettings, StartupError
 from service.transport import MSGPACK, open_session
@@ -266,10 +266,35 @@ def format_health(msg: HealthV1) -> str:
     )
 
 
+def format_mount(worker_id: str, sensor_id: str, mount: MountV1, reason: bool = True) -> str:
+    """One line for a sensor's MountV1: source, status, held / applied, height, roll, pitch, intensity scale.
+
+    Height is shown to 1 cm and angles to 0.1 deg (an ok estimate refined once a period reads the same);
+    reason=False leaves out the reason (its numbers move with every refit), which is what echo compares.
+    """
+
+    def num(value: float | None, unit: str, signed: bool = False) -> str:
+        return "-" if value is None else f"{value:+.1f}{unit}" if signed else f"{value:.2f}{unit}"
+
+    use = "applied" if mount.applied else "identity"
+    if mount.held:
+        use = "held: the last ok transform stays applied"
+    line = (
+        f"[mount] {worker_id} {sensor_id}: {mount.source} {mount.status}, {use}; height "
+        f"{num(mount.height_m, ' m')}, roll {num(mount.roll_deg, ' deg', True)}, pitch "
+        f"{num(mount.pitch_deg, ' deg', True)}, intensity /{mount.intensity_scale:g}"
+    )
+    return line + (f" ({mount.reason})" if reason and mount.reason else "")
+
+
 def run_echo(
     settings: ClientSettings, count: int, duration_s: float, show_health: bool, out: TextIO = sys.stdout
 ) -> int:
-    """``fsd-service echo``: print a live table of detections (+ health, errors) until count or duration."""
+    """``fsd-service echo``: print a live table of detections (+ health, errors) until count or duration.
+
+    With health shown, each sensor's mount (``format_mount``) is printed when it first appears in a health
+    record and again only when it changes, not with every record.
+    """
     stop = threading.Event()
     _stop_on_signals(stop)
     header = f"{'sensor':<10} {'seq':>6} {'boxes':>5}  {'age_ms':>8} {'infer_ms':>8} {'batch':>5}  classes"
@@ -278,6 +303,7 @@ def run_echo(
         print(header, file=out, flush=True)
         seen = 0
         pending: dict = {}
+        mounts: dict[tuple[str, str], str] = {}  # (worker_id, sensor_id) -> the mount as last printed
         deadline = time.monotonic() + duration_s if duration_s > 0 else float("inf")
         while not stop.is_set() and time.monotonic() < deadline and not (count and seen >= count):
             item = listener.get(0.2)
@@ -298,6 +324,14 @@ def run_echo(
                 seen += 1
             elif kind == "health" and show_health:
                 print(format_health(msg), file=out, flush=True)
+                for sensor in msg.sensors:
+                    if sensor.mount is None:
+                        continue
+                    ident, mount = (msg.worker_id, sensor.sensor_id), sensor.mount
+                    shown = format_mount(*ident, mount, reason=False)
+                    if mounts.get(ident) != shown:
+                        mounts[ident] = shown
+                        print(format_mount(*ident, mount), file=out, flush=True)
             elif kind == "errors":
                 print(
                     f"[error] {msg.key} {msg.code} {msg.field}: {msg.reason} (limit: {msg.limit})",

@@ -553,10 +553,16 @@ class Worker:
         elif mount.source == "estimated" and changed and mount.estimate is not None:
             est = mount.estimate
             level = "" if est.ok or est.status == "pending" else "warning: "
-            applied = " (applied)" if est.ok else ""
+            # not ok after an ok estimate: that one stays applied (held)
+            if mount.held and mount.last_ok is not None:
+                said = (
+                    f"mount {est.status}: {est.reason}; the last ok transform is kept "
+                    f"({mount.last_ok.summary()})"
+                )
+            else:
+                said = est.summary() + (" (applied)" if est.ok else "")
             self._log_line(
-                f"fsd-service: {level}sensor {sensor_id!r} ({key!r}) has no --sensors entry; estimated "
-                f"{est.summary()}{applied}"
+                f"fsd-service: {level}sensor {sensor_id!r} ({key!r}) has no --sensors entry; estimated {said}"
             )
 
     def _run_batch(self, batch: list[tuple[str, _Inbound]]) -> None:

@@ -10,6 +10,7 @@ Skipped when the real fixtures (../shared/data/real) are absent.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +142,34 @@ def test_no_ground_in_view_is_reported_not_applied(worker, session_to, real_dir)
         assert s.processed == 3  # still served, in the cloud's frame as given (identity)
         assert log.count(f"sensor {sid!r}") == 1 and f"warning: sensor {sid!r}" in log, log
         assert "using the identity transform" in log
+
+
+def test_a_later_unstable_estimate_holds_the_last_ok_one(worker, session_to, real_dir) -> None:
+    """3 level scans (ok), then the scan lifted 0.3 m: the 6th cloud makes the window of 10 unstable (3 vs 3).
+
+    Health says unstable, held, still applied at the ok height; the log says so once. After the ok estimate
+    a cloud is refitted once per 1 s period, hence the pauses.
+    """
+    session = session_to(worker.endpoint)
+    out = Outputs(session)
+    raw = kitti_raw(real_dir, 1)
+    publish_each(session, out, "khold", [raw] * 3)
+    assert sensor_stats(settle(session, worker.worker_id, 3), "khold").mount.status == "ok"
+    for k in range(3, 6):
+        time.sleep(1.1)
+        publish_each(session, out, "khold", [raw + np.float32([0, 0, 0.3, 0])], seq0=k)
+    s = sensor_stats(settle(session, worker.worker_id, 6), "khold")
+    m = s.mount
+    assert (m.source, m.status, m.applied, m.held) == ("estimated", "unstable", True, True), m
+    assert not s.unconfigured, s  # a transform is applied
+    assert "moves between clouds" in m.reason and abs(m.height_m - 1.75) < 0.1 and m.confidence > 0, m
+    log = worker.log()
+    assert log.count("sensor 'khold'") == 3, log  # pending, ok, unstable (held)
+    assert (
+        "warning: sensor 'khold' ('lidar/khold/points') has no --sensors entry; estimated mount unstable: the "
+        "ground plane moves between clouds" in log
+    ), log
+    assert "; the last ok transform is kept (mount ok: height 1.7" in log, log
 
 
 def test_no_calibrate_flag(monkeypatch: pytest.MonkeyPatch) -> None:
