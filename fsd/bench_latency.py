@@ -31,6 +31,14 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _precision_used(model, device: str) -> str:
+    """The feature stages' precision as run ("fp32" or "bf16"; the dense model is always fp32)."""
+    from fsd.model.fsd import resolved_precision
+
+    test = getattr(model.cfg, "test", None)
+    return resolved_precision(getattr(test, "precision", "fp32"), torch.device(device))
+
+
 def run_latency(args) -> dict:
     """Median / p90 over `runs` timed forwards after `warmup` ones; per-stage times from the model."""
     from fsd.detector import load_model, make_batch
@@ -45,6 +53,10 @@ def run_latency(args) -> dict:
         cloud, source = default_cloud()
     model, preset, weights = load_model(args.checkpoint or args.preset, args.device)
     model.eval()
+    if getattr(args, "precision", None):
+        from fsd.tasks import set_precision
+
+        set_precision(model, args.precision)
     if getattr(args, "saturate", False):
         # every point is a foreground candidate: the per-frame caps bound the cost (worst case)
         k = model.cfg.num_classes
@@ -89,6 +101,7 @@ def run_latency(args) -> dict:
         "weights": weights,
         "device": args.device if not args.device.startswith("cuda") else torch.cuda.get_device_name(),
         "threads": torch.get_num_threads(),
+        "precision": _precision_used(model, args.device),
         "input": source,
         "points": int(len(cloud)),
         "points_in_range": int(stats.get("points", 0)),

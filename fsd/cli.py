@@ -52,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--variant", default=None, choices=["nogc"], help="inference-time ablation of a full checkpoint"
     )
+    ev.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "auto"],
+        default=None,
+        help="inference precision of the feature stages (default: the checkpoint's; auto = bf16 where native)",
+    )
 
     de = sub.add_parser(
         "detect",
@@ -102,6 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--threads", type=int, default=None)
     la.add_argument("--json", default=None)
     la.add_argument("--saturate", action="store_true", help="thresholds at 0: measure the cost at the caps")
+    la.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "auto"],
+        default=None,
+        help="inference precision of the feature stages (default: the checkpoint's; auto = bf16 where native)",
+    )
     bsub.add_parser("range", help="FSD vs dense counterpart across perception ranges", add_help=False)
     return parser
 
@@ -146,7 +158,13 @@ def _main(argv: list[str] | None = None) -> int:
         from fsd.tasks import run_eval
 
         result, table = run_eval(
-            args.checkpoint, args.data, args.frames, args.device, args.batch_size, args.variant
+            args.checkpoint,
+            args.data,
+            args.frames,
+            args.device,
+            args.batch_size,
+            args.variant,
+            args.precision,
         )
         print(table)
         if args.json:

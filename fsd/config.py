@@ -113,6 +113,10 @@ class CorrectionConfig:
     direction: bool = False
 
 
+#: Inference precision of the feature-only stages (TestConfig.precision).
+Precision = Literal["fp32", "bf16", "auto"]
+
+
 @dataclass(frozen=True)
 class TestConfig:
     """Decoding and NMS."""
@@ -122,6 +126,10 @@ class TestConfig:
     max_det: int = 300
     ego_radius: float = 0.0  # boxes whose centre lies within this BEV distance of the sensor are dropped, m
     final_score: Literal["iou", "product"] = "iou"  # paper: IoU-branch score; product: sqrt(s1 * iou)
+    # inference of the feature-only stages (window attention, segmentation head) in bfloat16 autocast:
+    # "auto" uses it where the device runs bf16 matmuls natively (AMX / AVX512-BF16 CPUs, bf16 GPUs), else
+    # float32; coordinates, SIR, boxes and scores stay float32. Training ignores it.
+    precision: Precision = "fp32"
 
 
 @dataclass(frozen=True)
@@ -214,7 +222,7 @@ CPU = FSDConfig(
         gt_jitter_copies=2,
         jitter_scaled=True,
     ),
-    test=TestConfig(ego_radius=2.5),
+    test=TestConfig(ego_radius=2.5, precision="auto"),
     loss=LossWeights(sem=3.0, res=2.0),  # official AV2 softmax seg weight 3, stage-2 residual weight 2
 )
 

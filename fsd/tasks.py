@@ -74,6 +74,21 @@ def predict_frames(detector, frames, batch_size: int = 4):
     return out
 
 
+def set_precision(model, precision: str) -> None:
+    """Override a loaded FSD model's inference precision (fp32, bf16, auto); the dense model has none."""
+    from dataclasses import replace
+    from typing import cast
+
+    from fsd.config import Precision
+    from fsd.model.fsd import FSD
+
+    if isinstance(model, FSD):
+        if precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"precision must be fp32, bf16 or auto, got {precision!r}")
+        test = replace(model.cfg.test, precision=cast(Precision, precision))
+        model.cfg = replace(model.cfg, test=test)
+
+
 def run_eval(
     checkpoint: str,
     data: str,
@@ -81,13 +96,17 @@ def run_eval(
     device: str = "cpu",
     batch_size: int = 4,
     variant: str | None = None,
+    precision: str | None = None,
 ):
-    """`fsd eval`: metrics dict and a Markdown table. variant="nogc" skips group correction at inference."""
+    """`fsd eval`: metrics dict and a Markdown table. variant="nogc" skips group correction at inference;
+    precision overrides the checkpoint's inference precision (fp32, bf16, auto)."""
     from fsd.data.sources import eval_frames
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate, format_table
 
     detector = load_detector(checkpoint, device, **({"variant": variant} if variant else {}))
+    if precision is not None:
+        set_precision(detector.model, precision)
     test_frames = eval_frames(data, frames)
     t0 = time.time()
     preds = predict_frames(detector, test_frames, batch_size)
@@ -95,6 +114,12 @@ def run_eval(
     result["checkpoint"] = checkpoint
     result["data"] = data
     result["variant"] = detector.cfg.variant
+    import torch
+
+    from fsd.model.fsd import FSD, resolved_precision
+
+    if isinstance(detector.model, FSD):  # as run on this device: "bf16" or "fp32"
+        result["precision"] = resolved_precision(detector.cfg.test.precision, torch.device(device))
     result["seconds"] = round(time.time() - t0, 1)
     return result, format_table(result)
 

@@ -20,7 +20,10 @@ WEIGHTS = ROOT / "fsd" / "weights" / "cpu.pt"
 def _check(path: Path) -> None:
     committed = json.loads(path.read_text())
     assert committed["checkpoint"] == "fsd/weights/cpu.pt"
-    result, _ = run_eval(str(WEIGHTS), committed["data"], committed["num_frames"])
+    # the committed file says which precision produced it ("auto" resolves per machine: bf16 with AMX)
+    result, _ = run_eval(
+        str(WEIGHTS), committed["data"], committed["num_frames"], precision=committed.get("precision", "fp32")
+    )
     assert result["num_frames"] == committed["num_frames"]
     for name, cls in committed["classes"].items():
         got = result["classes"][name]

@@ -9,6 +9,7 @@ correction), `full`.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import replace
 
@@ -22,7 +23,7 @@ from fsd.model.group_correction import GroupCorrection, decode_residual
 from fsd.model.grouping import group_points
 from fsd.model.layers import LinNormAct
 from fsd.model.seg_vote_head import SegVoteHead, decode_vote
-from fsd.model.sir import SIR
+from fsd.model.sir import SIR, Part
 from fsd.model.sst import SparseWindowEncoder
 from fsd.model.types import BoxPredictions, FSDOutput, Groups, PointBatch, PointStage, StageOutputs, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
@@ -50,6 +51,30 @@ class StageTimer:
         now = time.perf_counter()
         self.times[f"ms_{name}"] = self.times.get(f"ms_{name}", 0.0) + (now - self.last) * 1000
         self.last = now
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether the device runs bf16 matmuls natively (elsewhere they are emulated and slower than fp32)."""
+    return _native_bf16(device.type, device.index)
+
+
+def resolved_precision(precision: str, device: torch.device) -> str:
+    """What TestConfig.precision runs as on this device: "bf16" or "fp32" ("auto": bf16 where native)."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
+@functools.cache
+def _native_bf16(kind: str, index: int | None) -> bool:
+    device = torch.device(kind) if index is None else torch.device(kind, index)
+    if device.type == "cuda":
+        with torch.cuda.device(device):
+            return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+        return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+    return False
 
 
 class FSD(nn.Module):
@@ -150,7 +175,8 @@ class FSD(nn.Module):
         centers = voxel_centers(vox.voxel_coords, cfg.voxel.voxel_size, cfg.voxel.pc_range)  # [V, 3]
         timer.mark("voxelize")
         voxel_feats = self.vfe(points, p2v, centers, vox.num_voxels)  # [V, C]
-        voxel_feats = self.encoder(voxel_feats, vox.voxel_coords)  # [V, C]
+        with self._feature_amp(voxel_feats):
+            voxel_feats = self.encoder(voxel_feats, vox.voxel_coords).float()  # [V, C]
         timer.mark("encoder")
         stats = {
             "points": float(len(points)),
@@ -162,18 +188,27 @@ class FSD(nn.Module):
         pts = PointStage(points, batch_idx, p2v, voxel_feats, offset, empty, empty, empty, empty)
         return pts, stats
 
-    def _point_feats(self, pts: PointStage, idx: Tensor) -> Tensor:
-        """Point features [P, C+3] of points idx [P]: voxel feature ++ offset to the voxel centre.
+    def _feature_amp(self, like: Tensor) -> torch.autocast:
+        """bf16 autocast for the feature-only stages (window attention, segmentation head) at inference when
+        cfg.test.precision is "bf16": their inputs are learned features and sub-voxel offsets, never raw
+        coordinates (in bf16 a coordinate of 50 m is only good to 0.25 m), and they carry most of the matmuls.
+        Training is left to the trainer's own AMP setting."""
+        on = resolved_precision(self.cfg.test.precision, like.device) == "bf16"
+        on = on and not self.training and not torch.is_grad_enabled()
+        return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=on)
 
-        Never materialised for all N points: the seg head's first layer multiplies the voxel part per voxel.
-        """
-        return torch.cat([pts.voxel_feats.index_select(0, pts.point_to_voxel[idx]), pts.voxel_offset[idx]], 1)
+    def _point_feat_parts(self, pts: PointStage, idx: Tensor) -> list[Part]:
+        """Point features [P, C+3] of points idx [P] (voxel feature ++ offset to the voxel centre) as parts for
+        LinNormAct.forward_parts: never materialised; the voxel part is multiplied per voxel, then gathered."""
+        return [(pts.voxel_feats, pts.point_to_voxel[idx]), (pts.voxel_offset[idx], None)]
 
     def _segment(self, pts: PointStage, targets: Targets | None) -> tuple[PointStage, dict[str, Tensor]]:
         """Per-point segmentation and centre voting (Sec. 3.2), with L_sem and L_vote."""
-        seg_logits, vote_codes = self.seg_head.forward_parts(
-            [(pts.voxel_feats, pts.point_to_voxel), (pts.voxel_offset, None)]
-        )  # [N, S], [N, K, 3]
+        with self._feature_amp(pts.voxel_feats):
+            seg_logits, vote_codes = self.seg_head.forward_parts(
+                [(pts.voxel_feats, pts.point_to_voxel), (pts.voxel_offset, None)]
+            )  # [N, S], [N, K, 3]
+        seg_logits, vote_codes = seg_logits.float(), vote_codes.float()
         votes = decode_vote(vote_codes)  # [N, K, 3]
         class_scores = self.seg_head.class_scores(seg_logits.detach())  # [N, K]
         pts = replace(
@@ -194,16 +229,18 @@ class FSD(nn.Module):
         gidx, p2g, g = groups.point_idx, groups.point_to_group, groups.num_groups
         raw = self._raw_channels(pts)  # [N, R0]
         class_vote = pts.vote_codes[gidx, groups.group_class[p2g]].detach()  # [P, 3]
-        feats = torch.cat(
-            [self._point_feats(pts, gidx), pts.seg_logits[gidx].detach(), class_vote], dim=1
-        )  # [P, C']
+        feats = self._point_feat_parts(pts, gidx) + [
+            (pts.seg_logits[gidx].detach(), None),
+            (class_vote, None),
+        ]
         rel = xyz[gidx] - broadcast(groups.group_center, p2g)  # [P, 3]  X - p_avg(X', I)[I]
         if cfg.variant == "agg":
-            h = self.agg(torch.cat([raw[gidx], feats, rel], dim=1))  # [P, W]
+            h = self.agg.forward_parts([(raw[gidx], None), *feats, (rel, None)])  # [P, W]
             group_feats = torch.cat([segment_max(h, p2g, g), segment_mean(h, p2g, g)], dim=1)  # [G, 2W]
         else:
+            # feats [P, C'] = point features ++ seg logits ++ class vote, passed as parts (never concatenated)
             _, group_feats = self.sir(raw[gidx], feats, rel, p2g, g)  # [G, L*2W]
-        cls_logits, reg = self.box_head(group_feats)  # [G, K], [G, 8 or 10]
+        cls_logits, reg = (t.float() for t in self.box_head(group_feats))  # [G, K], [G, 8 or 10]; fp32 boxes
         boxes1 = decode_box(reg, groups.group_center)  # [G, 7]
         scores1, labels1 = cls_logits.sigmoid().max(dim=1)  # [G]
         stage1 = BoxPredictions(boxes1, scores1, labels1, groups.group_batch)
@@ -224,12 +261,13 @@ class FSD(nn.Module):
         cfg = self.cfg
         seg_detached = pts.seg_logits.detach()
 
-        def corr_feats(idx: Tensor) -> Tensor:
-            return torch.cat([self._point_feats(pts, idx), seg_detached[idx]], dim=1)  # [Q, C+3+S]
+        def corr_feats(idx: Tensor) -> list[Part]:
+            return self._point_feat_parts(pts, idx) + [(seg_detached[idx], None)]  # parts of [Q, C+3+S]
 
         res, iou_logits, nonempty = self.correction(
             pts.points[:, :3], self._raw_channels(pts), corr_feats, pts.batch_idx, rois.boxes, rois.batch
         )
+        res, iou_logits = res.float(), iou_logits.float()  # fp32 boxes and scores under bf16 autocast
         refined = decode_residual(res, rois.boxes)  # [R, 7]
         losses = {}
         if targets is not None:
@@ -255,7 +293,7 @@ class FSD(nn.Module):
         base = segment_mean(pts.points[:, :3], pts.point_to_voxel, v)  # [V, 3]
         voxel_batch = torch.zeros(v, dtype=torch.long, device=base.device)
         voxel_batch[pts.point_to_voxel] = pts.batch_idx  # [V]  every voxel holds at least one point
-        cls_logits, reg = self.voxel_head(pts.voxel_feats)  # [V, K], [V, 8 or 10]
+        cls_logits, reg = (t.float() for t in self.voxel_head(pts.voxel_feats))  # [V, K], [V, 8 or 10]
         boxes = decode_box(reg, base)
         scores, labels = cls_logits.sigmoid().max(dim=1)
         losses = {}

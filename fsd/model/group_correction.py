@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from fsd.config import CorrectionConfig
 from fsd.model.layers import mlp
-from fsd.model.sir import SIR, Gate
+from fsd.model.sir import SIR, Gate, Part
 from fsd.ops.boxes import points_in_boxes_pairs
 from fsd.ops.segment import segment_count, segment_max
 
@@ -101,14 +101,14 @@ class GroupCorrection(nn.Module):
         self,
         xyz: Tensor,
         point_raw: Tensor,
-        point_feats: Callable[[Tensor], Tensor],
+        point_feats: Callable[[Tensor], Tensor | list[Part]],
         batch_idx: Tensor,
         rois: Tensor,
         roi_batch: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Returns residual [R, 7 or 8], IoU logits [R] and the non-empty mask [R] bool.
 
-        point_feats(idx) gives the features [Q, C] of the points idx [Q] (gathered on demand).
+        point_feats(idx) gives the features [Q, C] of the points idx [Q] (gathered on demand), or their parts.
         """
         enlarged = torch.cat([rois[:, :3], rois[:, 3:6] + self.cfg.enlarge, rois[:, 6:]], dim=1)  # [R, 7]
         pidx, ridx = points_in_boxes_pairs(

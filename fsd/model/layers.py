@@ -11,6 +11,17 @@ from torch import Tensor, nn
 Norm = Literal["ln", "bn"]
 
 
+def accumulate_mm(out: Tensor, x: Tensor, w_t: Tensor, beta: float = 1.0) -> Tensor:
+    """out = beta * out + x @ w_t, in place: out must be a fresh tensor that no backward needs (a gather, a
+    sum, a product). Saves the full copy of `out` an out-of-place addmm makes. In-place ops are not autocast,
+    so under autocast the operands take out's dtype (what the out-of-place addmm would have computed in)."""
+    if x.dtype != out.dtype:
+        x = x.to(out.dtype)
+    if w_t.dtype != out.dtype:
+        w_t = w_t.to(out.dtype)
+    return out.addmm_(x, w_t, beta=beta)
+
+
 def linear_of_concat(
     linear: nn.Linear | Tensor, parts: list[tuple[Tensor, Tensor | None]], bias: Tensor | None = None
 ) -> Tensor:
@@ -65,7 +76,7 @@ def rows_of_concat(
             if out is None:
                 out = x[s:e] @ w.T if final_bias is None else torch.addmm(final_bias, x[s:e], w.T)
             else:
-                out = torch.addmm(out, x[s:e], w.T)
+                out = accumulate_mm(out, x[s:e], w.T)  # out is a fresh gather or sum
         assert out is not None  # parts is non-empty (checked above)
         return out
 

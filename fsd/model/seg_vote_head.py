@@ -78,21 +78,28 @@ class SegVoteHead(nn.Module):
         weight, bias, folded = first.fused()
         rows = rows_of_concat(weight, parts, bias)
         k = self.num_classes
-        seg = x0.new_empty(n, self.seg_channels)
-        vote = x0.new_empty(n, 3 * k)
+        seg: Tensor | None = None
+        vote: Tensor | None = None
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
             h = first.finish(rows(s, e), folded)
             for layer in self.mlp[1:]:
                 h = layer(h)
-            torch.addmm(self.seg.bias, h, self.seg.weight.T, out=seg[s:e])
-            torch.addmm(self.vote.bias, h, self.vote.weight.T, out=vote[s:e])
+            if seg is None or vote is None:  # the compute dtype (under autocast) is known after one chunk
+                seg, vote = h.new_empty(n, self.seg_channels), h.new_empty(n, 3 * k)
+            w_seg, w_vote = self.seg.weight.to(h.dtype), self.vote.weight.to(h.dtype)
+            torch.addmm(self.seg.bias.to(h.dtype), h, w_seg.T, out=seg[s:e])
+            torch.addmm(self.vote.bias.to(h.dtype), h, w_vote.T, out=vote[s:e])
+        assert seg is not None and vote is not None  # n > chunk here
         return seg, vote.view(-1, k, 3)
 
     def class_scores(self, seg_logits: Tensor) -> Tensor:
         """Per-class foreground probabilities [N, K] from seg_logits [N, S] (sigmoid, or softmax minus bg)."""
         if self.softmax:
-            return seg_logits.softmax(dim=1)[:, : self.num_classes]  # [N, K]
+            # a softmax along a 6-wide row axis is ~10x slower on CPU than along the long axis of the
+            # transpose; the result is a class-major view [N, K] whose columns (read per class by the
+            # grouping) are contiguous
+            return seg_logits.T.contiguous().softmax(dim=0)[: self.num_classes].T  # [N, K]
         return seg_logits.sigmoid()  # [N, K]
 
     def _heads(self, h: Tensor) -> tuple[Tensor, Tensor]:

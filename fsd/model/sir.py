@@ -19,6 +19,9 @@ from torch import Tensor, nn
 from fsd.model.layers import LinNormAct, mlp
 from fsd.ops.segment import segment_max
 
+#: A slice of a layer's input: rows x [P, C], or x [S, C] broadcast to P rows by an index [P] (layers.py).
+Part = tuple[Tensor, Tensor | None]
+
 #: How the relative geometry enters a SIR layer (the `SIRConfig.gate` variant).
 Gate = Literal["concat", "multiplicative"]
 
@@ -38,11 +41,17 @@ class SIRLayer(nn.Module):
         self.out_channels = width
         self.group_channels = 2 * width
 
-    def forward(self, feats: Tensor, rel: Tensor, ids: Tensor, num_groups: int) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, feats: Tensor | list[Part], rel: Tensor, ids: Tensor, num_groups: int
+    ) -> tuple[Tensor, Tensor]:
+        """feats [P, C_in], or parts (x, broadcast index or None) whose concatenation is the input (layers.py)."""
+        parts: list[Part] = [(feats, None)] if isinstance(feats, Tensor) else feats
         if self.gate == "concat":
-            h1 = self.lin1(torch.cat([feats, rel], dim=1))  # [P, W]  F'_l
+            # F'_l = LNA(CAT(F_l, rel)) as one accumulated product per part: no [P, C_in + R] concatenation
+            h1 = self.lin1.forward_parts(parts + [(rel, None)])  # [P, W]
         else:
-            h1 = self.lin1(feats * self.rel_mlp(rel))  # [P, W]
+            x = torch.cat([x if i is None else x.index_select(0, i) for x, i in parts], dim=1)  # [P, C_in]
+            h1 = self.lin1(x * self.rel_mlp(rel))  # [P, W]
         g1 = segment_max(h1, ids, num_groups)  # [G, W]
         h2 = self.lin2.forward_parts([(h1, None), (g1, ids)])  # [P, W]  F_{l+1} = LNA(CAT(F'_l, p_max[I]))
         g2 = segment_max(h2, ids, num_groups)  # [G, W]
@@ -72,11 +81,15 @@ class SIR(nn.Module):
         self.point_out_channels = width
 
     def forward(
-        self, point_raw: Tensor, feats: Tensor, rel: Tensor, ids: Tensor, num_groups: int
+        self, point_raw: Tensor, feats: Tensor | list[Part], rel: Tensor, ids: Tensor, num_groups: int
     ) -> tuple[Tensor, Tensor]:
-        """point_raw [P, R0], feats [P, C], rel [P, R], ids [P] -> point feats [P, W], group feats [G, L*2W]."""
+        """point_raw [P, R0], feats [P, C] (or its parts), rel [P, R], ids [P] -> point feats [P, W], group
+        feats [G, L*2W]."""
         group_feats = []
+        parts: list[Part] = [(feats, None)] if isinstance(feats, Tensor) else feats
+        out = point_raw.new_zeros(len(point_raw), 0)
         for layer in self.layers:
-            feats, g = layer(torch.cat([point_raw, feats], dim=1), rel, ids, num_groups)
+            out, g = layer([(point_raw, None), *parts], rel, ids, num_groups)  # CAT(raw, F_l), never built
+            parts = [(out, None)]
             group_feats.append(g)
-        return feats, torch.cat(group_feats, dim=1)
+        return out, torch.cat(group_feats, dim=1)

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsd.config import EncoderConfig
+from fsd.model.layers import accumulate_mm
 from fsd.ops.window import TokenGroups, bucket_groups, flat_groups, window_partition
 
 
@@ -57,8 +58,8 @@ class WindowAttentionLayer(nn.Module):
         w_qkv = torch.cat([self.qk.weight, self.v.weight], dim=0)  # [3C, C]
         b_qkv = torch.cat([self.qk.bias, self.v.bias], dim=0)  # [3C]
         w_pos = torch.cat([self.qk.weight, torch.zeros_like(self.v.weight)], dim=0)  # [3C, C]
-        qkv = torch.addmm(torch.addmm(b_qkv, pos, w_pos.T), x, w_qkv.T)  # [V, 3C]
-        out = x.new_zeros(num_tokens + 1, channels)  # [V + 1, C]; padded queries land in row V
+        qkv = accumulate_mm(torch.addmm(b_qkv, pos, w_pos.T), x, w_qkv.T)  # [V, 3C]
+        out = qkv.new_zeros(num_tokens + 1, channels)  # [V + 1, C]; padded queries land in row V
         for group in groups:
             num_groups, length = group.index.shape
             index = group.index.flatten()  # [G * L], padding = V
@@ -68,7 +69,7 @@ class WindowAttentionLayer(nn.Module):
             mask = group.valid_mask[:, None, None, :]  # [G, 1, 1, L]
             o = F.scaled_dot_product_attention(gq, gk, gv, attn_mask=mask)  # [G, H, L, C/H]
             o = o.transpose(1, 2).reshape(num_groups * length, channels)  # [G * L, C]
-            out = out.index_copy(0, index, o)
+            out.index_copy_(0, index, o)  # groups are disjoint; out is a fresh buffer no backward needs
         return out[:num_tokens]  # [V, C]
 
     def forward(self, x: Tensor, pos: Tensor, groups: list[TokenGroups]) -> Tensor:

@@ -7,7 +7,7 @@ from typing import cast
 import torch
 from torch import Tensor, nn
 
-from fsd.model.layers import LinNormAct, Norm
+from fsd.model.layers import LinNormAct, Norm, accumulate_mm, linear_of_concat
 from fsd.ops.segment import segment_max, segment_mean
 
 
@@ -49,12 +49,22 @@ class DynamicVoxelEncoder(nn.Module):
             voxel_term = voxel_term - bias
         w_point = torch.cat([self.xyz_scale * w[:, :3] + w_mean + w_centre, w[:, 3:f]], dim=1)  # [C, F]
         # h = points @ w_point.T - voxel_term[I] in one gather and one addmm
-        h = torch.addmm(voxel_term.index_select(0, point_to_voxel), points, w_point.T, alpha=1.0, beta=-1.0)
+        h = accumulate_mm(voxel_term.index_select(0, point_to_voxel), points, w_point.T, beta=-1.0)
         h = first.finish(h, folded)  # norm (unless folded), activation
         voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
-        for layer in self.layers[1:]:
-            h = cast(LinNormAct, layer).forward_parts(
-                [(h, None), (voxel_feats, point_to_voxel)]
-            )  # [N, C] of [h, pooled[I]]
+        for i, module in enumerate(self.layers[1:], start=2):
+            layer = cast(LinNormAct, module)
+            parts: list[tuple[Tensor, Tensor | None]] = [
+                (h, None),
+                (voxel_feats, point_to_voxel),
+            ]  # [h, pooled[I]]
+            if i == len(self.layers) and isinstance(layer[2], nn.ReLU) and not torch.is_grad_enabled():
+                # inference, last layer: the max commutes with the monotone ReLU, so pool the pre-activations
+                # and activate V rows instead of N (same values; training keeps the plain order)
+                weight, b, folded = layer.fused()
+                y = linear_of_concat(weight, parts, b)  # [N, C]
+                y = y if folded else layer[1](y)
+                return layer[2](segment_max(y, point_to_voxel, num_voxels))  # [V, C]
+            h = layer.forward_parts(parts)  # [N, C]
             voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
         return voxel_feats

@@ -1,0 +1,162 @@
+"""Issue 15 fast paths against their straightforward versions: the class-major softmax, SIR on input parts
+(no concatenation), in-place accumulation (values and gradients), and the encoder's in-place scatter."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fsd.config import EncoderConfig
+from fsd.model.layers import LinNormAct
+from fsd.model.seg_vote_head import SegVoteHead
+from fsd.model.sir import SIR
+from fsd.model.sst import SparseWindowEncoder
+
+
+def test_softmax_class_scores_equal_row_softmax():
+    torch.manual_seed(0)
+    head = SegVoteHead(8, (8,), 5, seg_loss="softmax")
+    logits = torch.randn(1000, 6) * 4
+    got = head.class_scores(logits)
+    torch.testing.assert_close(got, logits.softmax(dim=1)[:, :5], atol=1e-6, rtol=1e-6)
+    assert got.shape == (1000, 5)
+    torch.testing.assert_close(got[:, 2], logits.softmax(dim=1)[:, 2], atol=1e-6, rtol=1e-6)
+
+
+def _sir_reference(sir: SIR, raw: torch.Tensor, feats: torch.Tensor, rel, ids, g: int):
+    """Eq. 1-2 with explicit concatenations and a plain scatter max."""
+
+    def pmax(h):
+        return torch.full((g, h.shape[1]), -torch.inf).scatter_reduce(0, ids[:, None].expand_as(h), h, "amax")
+
+    group = []
+    for layer in sir.layers:
+        h1 = layer.lin1(torch.cat([raw, feats, rel], dim=1))
+        g1 = pmax(h1)
+        h2 = layer.lin2(torch.cat([h1, g1[ids]], dim=1))
+        g2 = pmax(h2)
+        group.append(torch.cat([g1, g2], dim=1))
+        feats = h2
+    return feats, torch.cat(group, dim=1)
+
+
+@pytest.mark.parametrize("as_parts", [False, True])
+def test_sir_on_parts_equals_concatenated_input(as_parts):
+    torch.manual_seed(1)
+    sir = SIR(4, 10, 3, 16, 3, "concat")
+    p, g = 400, 30
+    raw, rel = torch.randn(p, 4), torch.randn(p, 3)
+    voxel, p2v = torch.randn(50, 6), torch.randint(0, 50, (p,))
+    rest = torch.randn(p, 4)
+    ids = torch.randint(0, g, (p,))
+    ids[:g] = torch.arange(g)
+    feats = torch.cat([voxel[p2v], rest], dim=1)
+    inp = [(voxel, p2v), (rest, None)] if as_parts else feats
+    got_points, got_groups = sir(raw, inp, rel, ids, g)
+    ref_points, ref_groups = _sir_reference(sir, raw, feats, rel, ids, g)
+    torch.testing.assert_close(got_points, ref_points, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got_groups, ref_groups, atol=1e-5, rtol=1e-5)
+
+
+def test_in_place_accumulation_keeps_gradients():
+    """forward_parts accumulates into the gathered group term in place: values and every gradient equal the
+    concatenated layer's."""
+    torch.manual_seed(2)
+    layer = LinNormAct(9, 12, "gelu")
+    a = torch.randn(200, 4, requires_grad=True)
+    b = torch.randn(200, 2, requires_grad=True)
+    g = torch.randn(20, 3, requires_grad=True)
+    ids = torch.randint(0, 20, (200,))
+    out = layer.forward_parts([(g, ids), (a, None), (b, None)])
+    grads = torch.autograd.grad(out.square().sum(), [a, b, g, layer[0].weight])
+    ref = layer(torch.cat([g[ids], a, b], dim=1))
+    ref_grads = torch.autograd.grad(ref.square().sum(), [a, b, g, layer[0].weight])
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("grouping", ["flat", "bucket"])
+def test_encoder_in_place_scatter_equals_per_window_attention(grouping):
+    """Every token's output equals plain attention over the tokens of its group (one group at a time), and
+    the in-place scatter of the groups' outputs keeps the input's gradient."""
+    torch.manual_seed(3)
+    cfg = EncoderConfig(
+        d_model=16,
+        num_heads=2,
+        num_blocks=1,
+        ffn_dim=32,
+        window=(4, 4),
+        grouping=grouping,
+        flat_group=8,
+        buckets=(4, 8, 16),
+        dropout=0.0,
+    )
+    enc = SparseWindowEncoder(16, cfg).eval()
+    coords = torch.unique(
+        torch.stack([torch.zeros(300).long(), *torch.randint(0, 24, (2, 300)), torch.zeros(300).long()], 1),
+        dim=0,
+    )
+    x = torch.randn(len(coords), 16, requires_grad=True)
+    layer = enc.layers[0]
+    groups, pos = enc.make_groups(coords, False, False)
+    got = layer.attend(x, pos, groups)
+    qkv = torch.cat([(x + pos) @ layer.qk.weight.T + layer.qk.bias, x @ layer.v.weight.T + layer.v.bias], 1)
+    want = torch.zeros_like(got)
+    heads, c = layer.num_heads, x.shape[1]
+    for grp in groups:
+        for row, valid in zip(grp.index, grp.valid_mask, strict=True):
+            idx = row[valid]
+            q, k, v = qkv[idx].view(len(idx), 3, heads, c // heads).unbind(1)
+            att = torch.softmax(torch.einsum("lhd,mhd->hlm", q, k) / (c // heads) ** 0.5, dim=-1)
+            want[idx] = torch.einsum("hlm,mhd->lhd", att, v).reshape(len(idx), c)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    (gx,) = torch.autograd.grad(got.sum(), [x])
+    (wx,) = torch.autograd.grad(want.sum(), [x])
+    torch.testing.assert_close(gx, wx, atol=1e-4, rtol=1e-4)
+
+
+def test_model_runs_under_autocast(small_frames):
+    """The in-place accumulations take the autocast compute dtype (in-place ops are not autocast): a training
+    step and inference of the full recipe run under CPU bf16 autocast, the stand-in for CUDA fp16 AMP here."""
+    from dataclasses import replace
+
+    from fsd_helpers import TINY, batch_of, permissive
+
+    from fsd.config import CPU
+    from fsd.model.fsd import FSD
+
+    cfg = replace(TINY, head=CPU.head, correction=replace(TINY.correction, direction=True, train_mode="nms"))
+    cfg = replace(cfg, voxel=replace(cfg.voxel, norm="bn"), encoder=replace(cfg.encoder, grouping="flat"))
+    torch.manual_seed(0)
+    model = FSD(cfg).train()
+    batch, targets = batch_of(small_frames[:2], cfg, step=10_000)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(batch, targets)
+    assert out.losses and all(torch.isfinite(v) for v in out.losses.values())
+    sum(out.losses.values()).backward()
+    assert [n for n, p in model.named_parameters() if p.grad is None] == []
+    model = FSD(permissive(cfg)).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        dets = model(batch)
+    assert dets.boxes.dtype == torch.float32 and len(dets.boxes) > 0
+
+
+@pytest.mark.parametrize("norm", ["bn", "ln"])
+def test_voxel_encoder_pools_before_the_last_relu_at_inference(norm):
+    """Inference pools the last layer's pre-activations and applies ReLU per voxel: equal to the training
+    order (activation per point, then the max)."""
+    from fsd.model.voxel_encoder import DynamicVoxelEncoder
+
+    torch.manual_seed(4)
+    enc = DynamicVoxelEncoder(4, (8, 16, 16), norm=norm).eval()
+    n, v = 600, 50
+    points = torch.randn(n, 4) * 3
+    p2v = torch.randint(0, v, (n,))
+    p2v[:v] = torch.arange(v)
+    centers = torch.randn(v, 3)
+    with torch.no_grad():
+        fast = enc(points, p2v, centers, v)
+    plain = enc(points, p2v, centers, v)  # autograd on: activation per point, then the max
+    torch.testing.assert_close(fast, plain.detach(), atol=1e-5, rtol=1e-5)
+    assert (fast == 0).any() and (fast > 0).any()  # the ReLU is active on some channels
