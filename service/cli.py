@@ -78,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="refine an ok mount estimate from one cloud per this many seconds (default 1)",
     )
     run.add_argument(
+        "--heap-trim-period-s",
+        type=float,
+        help="return freed heap memory to the OS at most once per this many seconds (default 1; 0: off)",
+    )
+    run.add_argument(
         "--sharding",
         choices=["dynamic", "static"],
         help="dynamic (default): share sensors with the live workers; static: every sensor of --input-key",
@@ -217,6 +222,7 @@ def _run(args: argparse.Namespace) -> int:
         sensors=sensors,
         calibrate=args.calibrate,
         calibrate_period_s=args.calibrate_period_s,
+        heap_trim_period_s=args.heap_trim_period_s,
         sharding=args.sharding,
         static_sensors=args.static_sensors,
         membership_key=args.membership_key,

@@ -215,6 +215,12 @@ class WorkerSettings(ZenohSettings):
         description="Once a sensor's estimate is ok (or its window is full), it is refined from one cloud per "
         "this many seconds (to notice a moved sensor), s.",
     )
+    heap_trim_period_s: float = Field(
+        1.0,
+        ge=0.0,
+        description="Return freed heap memory to the OS (glibc malloc_trim) at most once per this many seconds, "
+        "between batches, so RSS follows live memory; 0 turns it off, s.",
+    )
     sharding: Literal["dynamic", "static"] = Field(
         "dynamic",
         description="Sensor ownership: 'dynamic' shares sensors among live workers (liveliness membership, "

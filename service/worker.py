@@ -40,6 +40,7 @@ from service.convert import detections_message, model_info, mount_message
 from service.health import Monitor
 from service.inbox import LatestInbox, collect_batch
 from service.membership import Membership, Ownership, StaticOwnership, worker_from_key
+from service.memory import HeapTrimmer
 from service.mount import SensorMount, SensorMounts
 from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
 from service.ros2 import (
@@ -104,6 +105,7 @@ class Worker:
         self._errors_pending = 0
         self._errors_lock = threading.Lock()
         self._mounts = SensorMounts(settings, on_update=self._mount_updated)  # predictor thread only
+        self._heap = HeapTrimmer(settings.heap_trim_period_s)  # predictor thread only
         self._draining = threading.Event()
         # Held while a batch's results are published; once _abandoned is set (the drain timed out and its
         # in-flight clouds were counted as dropped) the predictor thread publishes nothing more.
@@ -516,6 +518,7 @@ class Worker:
             )
             if batch:
                 self._run_batch(batch)
+                self._heap.maybe_trim()  # between batches: RSS follows live memory (service.memory)
             elif self._draining.is_set():
                 return
 
