@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import replace
 
 import torch
@@ -188,14 +189,16 @@ class FSD(nn.Module):
         pts = PointStage(points, batch_idx, p2v, voxel_feats, offset, empty, empty, empty, empty)
         return pts, stats
 
-    def _feature_amp(self, like: Tensor) -> torch.autocast:
+    def _feature_amp(self, like: Tensor) -> AbstractContextManager:
         """bf16 autocast for the feature-only stages (window attention, segmentation head) at inference when
         cfg.test.precision is "bf16": their inputs are learned features and sub-voxel offsets, never raw
         coordinates (in bf16 a coordinate of 50 m is only good to 0.25 m), and they carry most of the matmuls.
         Training is left to the trainer's own AMP setting."""
         on = resolved_precision(self.cfg.test.precision, like.device) == "bf16"
-        on = on and not self.training and not torch.is_grad_enabled()
-        return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=on)
+        if not on or self.training or torch.is_grad_enabled():
+            # a context, not autocast(enabled=False): that would switch off a trainer's own AMP inside it
+            return nullcontext()
+        return torch.autocast(like.device.type, dtype=torch.bfloat16)
 
     def _point_feat_parts(self, pts: PointStage, idx: Tensor) -> list[Part]:
         """Point features [P, C+3] of points idx [P] (voxel feature ++ offset to the voxel centre) as parts for

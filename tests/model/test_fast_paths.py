@@ -150,6 +150,14 @@ def test_voxel_encoder_pools_before_the_last_relu_at_inference(norm):
 
     torch.manual_seed(4)
     enc = DynamicVoxelEncoder(4, (8, 16, 16), norm=norm).eval()
+    if norm == "bn":  # non-trivial running statistics, so the folded affine layer is not the identity
+        with torch.no_grad():
+            for layer in enc.layers:
+                bn = layer[1]
+                bn.running_mean.uniform_(-1, 1)
+                bn.running_var.uniform_(0.5, 2.0)
+                bn.weight.uniform_(0.5, 1.5)
+                bn.bias.uniform_(-0.5, 0.5)
     n, v = 600, 50
     points = torch.randn(n, 4) * 3
     p2v = torch.randint(0, v, (n,))
@@ -160,3 +168,24 @@ def test_voxel_encoder_pools_before_the_last_relu_at_inference(norm):
     plain = enc(points, p2v, centers, v)  # autograd on: activation per point, then the max
     torch.testing.assert_close(fast, plain.detach(), atol=1e-5, rtol=1e-5)
     assert (fast == 0).any() and (fast > 0).any()  # the ReLU is active on some channels
+
+
+def test_feature_precision_never_switches_off_an_outer_autocast():
+    """Training under a trainer's AMP keeps autocast on inside the feature stages (a disabled autocast region
+    would silently run them in fp32); inference with precision bf16 turns it on; fp32 leaves it off."""
+    from dataclasses import replace
+
+    from fsd_helpers import TINY
+
+    from fsd.model.fsd import FSD
+
+    x = torch.zeros(2, 3)
+    model = FSD(replace(TINY, test=replace(TINY.test, precision="bf16"))).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16), model._feature_amp(x):
+        assert torch.is_autocast_enabled("cpu")
+    model.eval()
+    with torch.no_grad(), model._feature_amp(x):
+        assert torch.is_autocast_enabled("cpu")
+    model.cfg = replace(model.cfg, test=replace(model.cfg.test, precision="fp32"))
+    with torch.no_grad(), model._feature_amp(x):
+        assert not torch.is_autocast_enabled("cpu")
