@@ -60,11 +60,18 @@ class DynamicVoxelEncoder(nn.Module):
             ]  # [h, pooled[I]]
             if i == len(self.layers) and isinstance(layer[2], nn.ReLU) and not torch.is_grad_enabled():
                 # inference, last layer: the max commutes with the monotone ReLU, so pool the pre-activations
-                # and activate V rows instead of N (same values; training keeps the plain order)
+                # and activate V rows instead of N (same values; training keeps the plain order). With the
+                # BatchNorm folded the layer is affine, and its pooled part is constant within a voxel:
+                # max_i(W_h h_i + W_p p_v + b) = max_i(W_h h_i) + W_p p_v + b, so it is never broadcast.
                 weight, b, folded = layer.fused()
-                y = linear_of_concat(weight, parts, b)  # [N, C]
-                y = y if folded else layer[1](y)
-                return layer[2](segment_max(y, point_to_voxel, num_voxels))  # [V, C]
+                if folded:
+                    c = h.shape[1]
+                    y = segment_max(h @ weight[:, :c].T, point_to_voxel, num_voxels)  # [V, C]
+                    y = accumulate_mm(y if b is None else y.add_(b), voxel_feats, weight[:, c:].T)
+                else:
+                    y = layer[1](linear_of_concat(weight, parts, b))  # [N, C], norm per point
+                    y = segment_max(y, point_to_voxel, num_voxels)  # [V, C]
+                return layer[2](y)  # [V, C]
             h = layer.forward_parts(parts)  # [N, C]
             voxel_feats = segment_max(h, point_to_voxel, num_voxels)  # [V, C]
         return voxel_feats
