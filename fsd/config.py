@@ -36,6 +36,9 @@ class EncoderConfig:
     grouping: Literal["bucket", "flat"] = "bucket"  # padded token-count buckets, or equal-size flat groups
     buckets: tuple[int, ...] = (16, 32, 64, 144)  # bucket lengths; windows above the last are split
     flat_group: int = 64  # tokens per group when grouping == "flat"
+    # flat groups are cut per block of flat_block x flat_block windows (0: per sample, the first recipe),
+    # so a voxel more or less moves the groups of its block only (fsd.ops.window.flat_groups)
+    flat_block: int = 0
     dropout: float = 0.0
 
 

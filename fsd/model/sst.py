@@ -99,7 +99,7 @@ class SparseWindowEncoder(nn.Module):
         pos = sine_position_encoding(part.in_window_xy, self.cfg.window, self.cfg.d_model)  # [V, C]
         if self.cfg.grouping == "bucket":
             return bucket_groups(part, self.cfg.buckets), pos
-        return [flat_groups(part, voxel_coords[:, 0], self.cfg.flat_group, y_major)], pos
+        return [flat_groups(part, voxel_coords[:, 0], self.cfg.flat_group, y_major, self.cfg.flat_block)], pos
 
     def forward(self, voxel_feats: Tensor, voxel_coords: Tensor) -> Tensor:
         """voxel_feats [V, C_in], voxel_coords [V, 4] (batch, ix, iy, iz) -> [V, d_model]."""

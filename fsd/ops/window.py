@@ -18,10 +18,12 @@ from fsd.ops.runs import pack_keys, rank_in_runs
 
 @dataclass(frozen=True)
 class WindowPartition:
-    """window_key [V] int64 (sample-aware window id); in_window_xy [V, 2] int64 voxel offset in the window."""
+    """window_key [V] int64 (sample-aware window id); in_window_xy [V, 2] int64 voxel offset in the window;
+    window_xy [V, 2] int64 window index (x, y)."""
 
     window_key: Tensor
     in_window_xy: Tensor
+    window_xy: Tensor
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,7 @@ def window_partition(voxel_coords: Tensor, window: tuple[int, int], shifted: boo
     key = pack_keys([(voxel_coords[:, 0], 23), (win_x, 20), (win_y, 20)], check=False)  # [V]
     # unchecked: voxel coordinates are non-negative grid indices, and a 2^20-window axis is ~4000 km
     in_xy = torch.stack([gx - win_x * wx, gy - win_y * wy], dim=1)  # [V, 2]
-    return WindowPartition(window_key=key, in_window_xy=in_xy)
+    return WindowPartition(window_key=key, in_window_xy=in_xy, window_xy=torch.stack([win_x, win_y], dim=1))
 
 
 def bucket_groups(partition: WindowPartition, buckets: tuple[int, ...]) -> list[TokenGroups]:
@@ -84,11 +86,16 @@ def bucket_groups(partition: WindowPartition, buckets: tuple[int, ...]) -> list[
     return out
 
 
-def flat_groups(partition: WindowPartition, batch_idx: Tensor, group_size: int, y_major: bool) -> TokenGroups:
-    """Equal-size groups cut from each sample's window-sorted token sequence (FlatFormer-style).
+def flat_groups(
+    partition: WindowPartition, batch_idx: Tensor, group_size: int, y_major: bool, block: int = 0
+) -> TokenGroups:
+    """Equal-size groups cut from window-sorted token sequences (FlatFormer-style).
 
-    Tokens are sorted by (window, in-window raster; x- or y-major), then each sample's sequence is cut
-    into groups of `group_size`; only a sample's last group is padded.
+    Tokens are sorted by (window, in-window raster; x- or y-major). block 0: each sample's whole sequence is
+    cut into groups of `group_size`, so one voxel more or less anywhere shifts every later cut (a cloud
+    lifted by 1 cm, which lets 17 ground voxels into range, changed the features of every voxel). block k:
+    the sequence of each block of k x k windows is cut on its own, so a change moves the groups of its block
+    only. Only a sequence's last group is padded.
     """
     key = partition.window_key
     num_tokens = len(key)
@@ -100,14 +107,18 @@ def flat_groups(partition: WindowPartition, batch_idx: Tensor, group_size: int, 
     raster = (b << 10) + a if y_major else (a << 10) + b  # [V]
     by_raster = torch.argsort(raster, stable=True)  # [V]
     order = by_raster[torch.argsort(key[by_raster], stable=True)]  # [V]; key holds the batch first
-    sample = batch_idx[order]  # [V] non-decreasing
-    _, rank, counts = rank_in_runs(sample)
-    groups_per_sample = torch.div(counts + group_size - 1, group_size, rounding_mode="floor")  # [S]
-    group_offset = torch.cumsum(groups_per_sample, 0) - groups_per_sample  # [S]
-    _, sample_run = torch.unique_consecutive(sample, return_inverse=True)
-    gid = group_offset[sample_run] + torch.div(rank, group_size, rounding_mode="floor")  # [V]
-    index = torch.full(
-        (int(groups_per_sample.sum()), group_size), num_tokens, dtype=torch.long, device=device
-    )
+    if block > 0:
+        bxy = torch.div(partition.window_xy, block, rounding_mode="floor")  # [V, 2] block of each token
+        block_key = pack_keys([(batch_idx, 23), (bxy[:, 0], 20), (bxy[:, 1], 20)], check=False)  # [V]
+        order = order[torch.argsort(block_key[order], stable=True)]  # blocks, then windows, then raster
+        sequence = block_key[order]  # [V] non-decreasing: one sequence per (sample, block)
+    else:
+        sequence = batch_idx[order]  # [V] non-decreasing: one sequence per sample
+    _, rank, counts = rank_in_runs(sequence)
+    groups_per_seq = torch.div(counts + group_size - 1, group_size, rounding_mode="floor")  # [S]
+    group_offset = torch.cumsum(groups_per_seq, 0) - groups_per_seq  # [S]
+    _, seq_run = torch.unique_consecutive(sequence, return_inverse=True)
+    gid = group_offset[seq_run] + torch.div(rank, group_size, rounding_mode="floor")  # [V]
+    index = torch.full((int(groups_per_seq.sum()), group_size), num_tokens, dtype=torch.long, device=device)
     index[gid, rank % group_size] = order  # [G, L]
     return TokenGroups(index=index, valid_mask=index < num_tokens)

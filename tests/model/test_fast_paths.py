@@ -76,7 +76,7 @@ def test_in_place_accumulation_keeps_gradients():
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("grouping", ["flat", "bucket"])
+@pytest.mark.parametrize("grouping", ["flat", "bucket", "flat-block"])
 def test_encoder_in_place_scatter_equals_per_window_attention(grouping):
     """Every token's output equals plain attention over the tokens of its group (one group at a time), and
     the in-place scatter of the groups' outputs keeps the input's gradient."""
@@ -87,8 +87,9 @@ def test_encoder_in_place_scatter_equals_per_window_attention(grouping):
         num_blocks=1,
         ffn_dim=32,
         window=(4, 4),
-        grouping=grouping,
+        grouping="flat" if grouping == "flat-block" else grouping,
         flat_group=8,
+        flat_block=2 if grouping == "flat-block" else 0,
         buckets=(4, 8, 16),
         dropout=0.0,
     )

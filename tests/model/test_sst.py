@@ -50,3 +50,40 @@ def test_window_attention_matches_per_group_oracle(grouping):
         layer = enc.layers[int(shifted)]
         got = layer.attend(x, pos, groups)
         torch.testing.assert_close(got, _oracle_attend(layer, x, pos, groups), atol=1e-5, rtol=1e-4)
+
+
+def _groups_as_sets(coords: torch.Tensor, block: int) -> set[frozenset[tuple[int, ...]]]:
+    from fsd.ops.window import flat_groups, window_partition
+
+    part = window_partition(coords, (4, 4), shifted=False)
+    groups = flat_groups(part, coords[:, 0], 8, y_major=False, block=block)
+    out = set()
+    for row, valid in zip(groups.index, groups.valid_mask, strict=True):
+        out.add(frozenset(tuple(coords[i].tolist()) for i in row[valid]))
+    return out
+
+
+def test_flat_groups_cut_per_block_are_local():
+    """block k: every group lies in one block of k x k windows and one sample, and a voxel added in one
+    block leaves the groups of every other block as they were; block 0 (per-sample cuts) moves them all."""
+    torch.manual_seed(5)
+    xy = torch.unique(torch.randint(0, 64, (900, 2)), dim=0)
+    coords = torch.cat([torch.zeros(len(xy), 1).long(), xy, torch.zeros(len(xy), 1).long()], 1)
+    coords = torch.cat([coords, coords + torch.tensor([1, 0, 0, 0])])  # two samples
+    block = 2  # windows of 4 voxels: blocks of 8 x 8 voxels
+    groups = _groups_as_sets(coords, block)
+    for g in groups:
+        assert len({(c[0], c[1] // 8, c[2] // 8) for c in g}) == 1  # one sample, one block
+    assert sum(len(g) for g in groups) == len(coords)
+    # add one voxel in sample 0's first block: only that block's groups may change
+    free = [(x, y) for x in range(8) for y in range(8) if not ((xy[:, 0] == x) & (xy[:, 1] == y)).any()]
+    extra = torch.tensor([[0, free[0][0], free[0][1], 0]])
+    moved = _groups_as_sets(torch.cat([extra, coords]), block)
+
+    def outside(gs):
+        return {g for g in gs if not any(c[0] == 0 and c[1] < 8 and c[2] < 8 for c in g)}
+
+    assert outside(moved) == outside(groups)
+    assert _groups_as_sets(torch.cat([extra, coords]), 0) != _groups_as_sets(coords, 0)
+    before, after = _groups_as_sets(coords, 0), _groups_as_sets(torch.cat([extra, coords]), 0)
+    assert len(outside(before) ^ outside(after)) > 10  # per-sample cuts: the change spreads far
