@@ -20,6 +20,8 @@ MASK_BOX_CHUNK = 64
 PAIR_CHUNK = 1 << 20
 #: Largest BEV occupancy grid (samples x cells) used to skip points far from every box; above it, no skipping.
 MAX_OCCUPANCY_CELLS = 1 << 24
+#: x-cells per half-width of a typical box's axis-aligned rectangle in points_in_boxes_pairs.
+X_CELLS_PER_HALF_BOX = 4.0
 
 
 def box_corners_bev(boxes: Tensor) -> Tensor:
@@ -110,7 +112,9 @@ def points_in_boxes_pairs(
     # half extents of each rotated box's axis-aligned bounding rectangle (+ margin): the search window
     hx = (half[:, 0] * cos_b).abs() + (half[:, 1] * sin_b).abs() + 1e-6  # [M]
     hy = (half[:, 0] * sin_b).abs() + (half[:, 1] * cos_b).abs() + 1e-6  # [M]
-    cell = max(float(hx.median()), 1e-3)  # x-cell width (metres): a typical box spans ~3 cells
+    # x-cell width (metres): a typical box spans ~2 * X_CELLS_PER_HALF_BOX + 1 cells, and each (box, x-cell) query
+    # searches the y-extent of the rotated rectangle inside that cell's slab, so candidates hug the rectangle
+    cell = max(float(hx.median()) / X_CELLS_PER_HALF_BOX, 1e-3)
     x0 = float(pts[:, 0].min())
     y0 = float(pts[:, 1].min())
     y_span = float(pts[:, 1].max()) - y0 + 1.0
@@ -149,27 +153,27 @@ def points_in_boxes_pairs(
         - q_first.index_select(0, q_box)
     )  # [Q]
     q_row = (box_batch.index_select(0, q_box) * x_cells + q_cell).to(torch.float64)  # [Q]
-    q_y = bx.index_select(0, q_box)[:, 1] - y0  # [Q]
-    q_r = hy.index_select(0, q_box)  # [Q]
-    lo_key = q_row * y_span + (q_y - q_r).clamp(min=0.0)
-    hi_key = q_row * y_span + (q_y + q_r).clamp(max=y_span - 0.5)
+    slab_x = x0 + q_cell.to(torch.float64) * cell  # [Q] left edge of the query's x-cell
+    q_lo, q_hi = _slab_y_range(
+        box_corners_bev(bx).index_select(0, q_box), slab_x - 1e-6, slab_x + cell + 1e-6
+    )  # [Q] (lo > hi where the slab misses the rectangle: no candidates)
+    lo_key = q_row * y_span + (q_lo - 1e-6 - y0).clamp(min=0.0)
+    hi_key = q_row * y_span + (q_hi + 1e-6 - y0).clamp(max=y_span - 0.5)
     start = torch.searchsorted(sorted_key, lo_key, side="left")  # [Q]
     stop = torch.searchsorted(sorted_key, hi_key, side="right")  # [Q]
     count = (stop - start).clamp_(min=0)  # [Q]
 
     point_parts: list[Tensor] = []
     box_parts: list[Tensor] = []
+    # each box's test parameters in one table, gathered once per candidate: centre (3), cos, sin, half size (3)
+    table = torch.cat([bx[:, :3], cos_b[:, None], sin_b[:, None], half], dim=1)  # [M, 8]
     for local_q, cand_pos in expand_ranges(start, count, PAIR_CHUNK):
         cand_point = order.index_select(0, cand_pos)  # [P]
         cand_box = q_box.index_select(0, local_q)  # [P]
-        # the test of _inside, with each box's cos/sin/half size computed once per box
-        keep = _inside_offsets(
-            pts.index_select(0, cand_point) - bx[:, :3].index_select(0, cand_box),
-            cos_b.index_select(0, cand_box),
-            sin_b.index_select(0, cand_box),
-            half.index_select(0, cand_box),
-        )
-        keep &= point_batch.index_select(0, cand_point) == box_batch.index_select(0, cand_box)
+        # the test of _inside, with each box's cos/sin/half size computed once per box; a candidate shares its
+        # box's sample by construction (the sorted key's row holds the batch)
+        par = table.index_select(0, cand_box)  # [P, 8]
+        keep = _inside_offsets(pts.index_select(0, cand_point) - par[:, :3], par[:, 3], par[:, 4], par[:, 5:])
         point_parts.append(cand_point[keep])
         box_parts.append(cand_box[keep])
     if not point_parts:
@@ -197,6 +201,27 @@ def points_in_boxes_pairs(
     point_idx = point_idx.index_select(0, perm)
     box_idx = box_idx.index_select(0, perm)
     return point_idx, box_idx
+
+
+def _slab_y_range(corners: Tensor, xa: Tensor, xb: Tensor) -> tuple[Tensor, Tensor]:
+    """y-extent (lo [Q], hi [Q]) of convex quadrilaterals corners [Q, 4, 2] (in order) within the vertical slabs
+    xa <= x <= xb [Q]: the extremes over the corners inside the slab and the edges' crossings of its two lines.
+    lo > hi (inf, -inf) where a slab misses its quadrilateral."""
+    x, y = corners[..., 0], corners[..., 1]  # [Q, 4]
+    inf = torch.full_like(x, float("inf"))
+    inside = (x >= xa[:, None]) & (x <= xb[:, None])  # [Q, 4]
+    lo = torch.where(inside, y, inf).amin(dim=1)
+    hi = torch.where(inside, y, -inf).amax(dim=1)
+    x2, y2 = x.roll(-1, dims=1), y.roll(-1, dims=1)  # [Q, 4] the other end of each edge
+    dx = x2 - x
+    safe = torch.where(dx == 0, torch.ones_like(dx), dx)
+    for line in (xa, xb):
+        t = (line[:, None] - x) / safe  # [Q, 4] where the edge crosses x = line
+        hit = (dx != 0) & (t >= 0) & (t <= 1)
+        cross = y + t * (y2 - y)
+        lo = torch.minimum(lo, torch.where(hit, cross, inf).amin(dim=1))
+        hi = torch.maximum(hi, torch.where(hit, cross, -inf).amax(dim=1))
+    return lo, hi
 
 
 def _box_cells(

@@ -278,3 +278,26 @@ def test_pairs_boxes_in_fewer_samples_than_points():
     ep, eb = _dense_pairs(points, pb, boxes, bb)
     assert len(ep) > 20
     assert torch.equal(p, ep) and torch.equal(b, eb)
+
+
+def test_pairs_find_points_on_rotated_edges_and_corners():
+    """The per-slab y-ranges hug each rotated rectangle; points on its edges and corners (inclusive test)
+    and just outside are classified as the dense mask does."""
+    g = torch.Generator().manual_seed(11)
+    boxes = _random_boxes(40, 6, spread=20.0).double()
+    boxes[:, 6] = torch.rand(40, generator=g, dtype=torch.float64) * 2 * math.pi
+    corners = box_corners_bev(boxes)  # [M, 4, 2]
+    t = torch.rand(40, 4, 6, 1, generator=g, dtype=torch.float64)
+    edge = corners[:, :, None] + t * (corners.roll(-1, dims=1) - corners)[:, :, None]  # [M, 4, 6, 2]
+    xy = torch.cat([corners.reshape(-1, 2), edge.reshape(-1, 2)])  # [M * 4 + M * 24, 2]
+    owner = torch.cat([torch.arange(40).repeat_interleave(4), torch.arange(40).repeat_interleave(24)])
+    centre = boxes[owner, :2]
+    xy = torch.cat([xy, centre + (xy - centre) * 1.0001, centre + (xy - centre) * 0.9999])  # on, out, in
+    z = boxes[owner.repeat(3), 2:3]
+    points = torch.cat([xy, z], 1)
+    pb = torch.zeros(len(points), dtype=torch.int64)
+    bb = torch.zeros(len(boxes), dtype=torch.int64)
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    assert len(ep) >= 40 * 28  # every inner copy at least
+    assert torch.equal(p, ep) and torch.equal(b, eb)
