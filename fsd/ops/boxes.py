@@ -186,16 +186,27 @@ def points_in_boxes_pairs(
             # rank within each box by the hash order and keep the lowest ranks, before the (box, point) sort,
             # so that sort only sees the kept pairs. The hash is of the index within the point's own sample,
             # so a frame keeps the same points in any batch.
+            cap = int(max_points_per_box)
             first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
             first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
             local = point_idx - first.index_select(0, point_batch.index_select(0, point_idx))
-            order = torch.argsort(box_idx * (1 << 32) + spread_order(local))  # keys are unique per pair
+            hashed = spread_order(local)  # [P] uniform in [0, 2^32)
+            # Only the `cap` smallest hashes of each box matter: first drop the pairs above a per-box bound that
+            # about 2 * cap of its hashes pass. A box with fewer than cap survivors keeps all its pairs, so the
+            # cap smallest always survive and the result is the same as ranking every pair.
+            bound = ((2 * cap) * float(1 << 32) / per_box.clamp(min=1).to(torch.float64)).clamp(max=2.0**32)
+            keep = hashed.to(torch.float64) < bound.index_select(0, box_idx)  # [P]
+            short = torch.bincount(box_idx[keep], minlength=num_boxes) < cap  # [M]
+            keep |= short.index_select(0, box_idx)
+            point_idx, box_idx, hashed = point_idx[keep], box_idx[keep], hashed[keep]
+            per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
+            order = torch.argsort(box_idx * (1 << 32) + hashed)  # keys are unique per pair
             box_start = torch.cumsum(per_box, 0) - per_box  # [M]
             rank = torch.empty_like(order)
             rank[order] = torch.arange(order.shape[0], device=device) - box_start.index_select(
                 0, box_idx.index_select(0, order)
             )
-            keep = rank < int(max_points_per_box)
+            keep = rank < cap
             point_idx, box_idx = point_idx[keep], box_idx[keep]
     perm = torch.argsort(box_idx * num_points + point_idx)
     point_idx = point_idx.index_select(0, perm)

@@ -301,3 +301,27 @@ def test_pairs_find_points_on_rotated_edges_and_corners():
     ep, eb = _dense_pairs(points, pb, boxes, bb)
     assert len(ep) >= 40 * 28  # every inner copy at least
     assert torch.equal(p, ep) and torch.equal(b, eb)
+
+
+@pytest.mark.parametrize("cap", [1, 7, 40, 400])
+def test_capped_pairs_are_each_box_smallest_hashes(cap):
+    """The per-box hash bound that prunes pairs before ranking keeps exactly the cap smallest hashes of every
+    box, also for boxes with fewer survivors than cap (they keep all their pairs) and boxes under the cap."""
+    g = torch.Generator().manual_seed(3)
+    points = torch.rand(20000, 3, generator=g) * torch.tensor([20.0, 20.0, 2.0]) - torch.tensor(
+        [10.0, 10.0, 0.0]
+    )
+    boxes = _random_boxes(30, 2, spread=16.0).float()
+    boxes[:, 2], boxes[:, 5] = 1.0, 2.0
+    boxes[:4, 3:5] *= 3  # dense boxes: thousands of points
+    pb = torch.zeros(20000, dtype=torch.int64)
+    bb = torch.zeros(30, dtype=torch.int64)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    assert int(torch.bincount(eb).max()) > 10 * cap or cap == 400
+    key = spread_order(ep)
+    want = torch.zeros(len(ep), dtype=torch.bool)
+    for b in torch.unique(eb):
+        rows = (eb == b).nonzero().flatten()
+        want[rows[torch.argsort(key[rows])[:cap]]] = True
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=cap)
+    assert torch.equal(p, ep[want]) and torch.equal(b, eb[want])
