@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 from fsd.data.calibrate import estimate_mount  # noqa: E402
 from fsd.data.readers import read_frame  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
+from fsd.model.sst import SparseWindowEncoder  # noqa: E402
 from fsd.structures import transform_points  # noqa: E402
 
 KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
@@ -57,8 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| flat_block | test | {' | '.join(p.stem for p in scans)} | all |")
     print("|---" * (len(scans) + 3) + "|")
     for block in (int(b) for b in args.flat_block.split(",")):
-        det.model.cfg = replace(base, encoder=replace(base.encoder, flat_block=block))
-        det.model.encoder.cfg = det.model.cfg.encoder
+        cfg = replace(base, encoder=replace(base.encoder, flat_block=block))
+        det.model.cfg = cfg
+        encoder = det.model.encoder
+        assert isinstance(encoder, SparseWindowEncoder)  # the FSD model's, which reads its own EncoderConfig
+        encoder.cfg = cfg.encoder
         lift, mount = [], []
         for path in scans:
             ref = read_frame(path)
