@@ -17,6 +17,11 @@ OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batc
 OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v4/model.pt --stage2-direction --train-only correction.flip \
   --steps 2500 --lr 2e-3 --ckpt-every 500 --seed 3 --threads 2 --out runs/cpu_v4_flip
 
+# 1c. The equal-budget dense counterpart (same steps and seed), committed as benchmarks/weights/dense_cpu.pt.
+OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2 --steps "$STEPS" --seed 0 \
+  --threads 2 --out runs/dense_v4
+cp runs/dense_v4/model.pt benchmarks/weights/dense_cpu.pt
+
 # 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
 $BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v4_flip/model.pt --frames 40 \
   --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
@@ -26,13 +31,21 @@ $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --jso
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 8 --json docs/metrics/fsd_sim_test_smoke.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
   --json docs/metrics/fsd_nogc_sim_test.json
+$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
+  --json docs/metrics/fsd_sim_test_fp32.json
+$BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
 $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/real_frames.json
+$BIN/python benchmarks/stability.py --flat-block 0,8
 $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
 
 # 4. Latency (whole model and per stage), trained weights and worst case at the caps, and the paper preset.
 $BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --runs 10 --json docs/metrics/latency_cpu.json
 $BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --saturate --runs 5 --json docs/metrics/latency_cpu_caps.json
 $BIN/fsd bench latency --preset paper --saturate --runs 3 --json docs/metrics/latency_paper_caps.json
+
+$BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --precision fp32 --runs 10 --json docs/metrics/latency_cpu_fp32.json
+bash benchmarks/paired_latency.sh 9a5db00 3 2 runs/paired_9a5db00
+$BIN/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json docs/metrics/batch_cpu.json
 
 # 5. Range scaling, FSD (trained weights) vs the dense counterpart (cost only), one process.
 $BIN/fsd bench range --fsd fsd/weights/cpu.pt --json docs/metrics/range.json --png docs/range_scaling.png
