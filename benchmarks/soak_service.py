@@ -16,7 +16,7 @@ The full run (30 minutes):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/soak_service.py
 A 60-second smoke of the script (not the soak):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/soak_service.py --duration 60 --rss-period 1 \\
-        --png docs/soak_rss_smoke_60s.png --out runs/soak_smoke.json
+        --png runs/soak_rss_smoke_60s.png --out runs/soak_smoke.json
 """
 
 from __future__ import annotations
