@@ -36,6 +36,10 @@ $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test -
 $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
 $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/real_frames.json
 $BIN/python benchmarks/stability.py --flat-block 0,8
+$BIN/python -c "import torch; c = torch.load('fsd/weights/cpu.pt', weights_only=False); \
+c['config']['encoder']['flat_block'] = 8; torch.save(c, 'runs/cpu_flat_block8.pt')"  # flat_block8: inference only
+$BIN/fsd eval --checkpoint runs/cpu_flat_block8.pt --data sim:test --frames 200 \
+  --json docs/metrics/fsd_sim_test_flat_block8.json  # flat_block8
 $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
 
 # 4. Latency (whole model and per stage), trained weights and worst case at the caps, and the paper preset.

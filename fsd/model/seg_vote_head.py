@@ -87,9 +87,10 @@ class SegVoteHead(nn.Module):
                 h = layer(h)
             if seg is None or vote is None:  # the compute dtype (under autocast) is known after one chunk
                 seg, vote = h.new_empty(n, self.seg_channels), h.new_empty(n, 3 * k)
-            w_seg, w_vote = self.seg.weight.to(h.dtype), self.vote.weight.to(h.dtype)
-            torch.addmm(self.seg.bias.to(h.dtype), h, w_seg.T, out=seg[s:e])
-            torch.addmm(self.vote.bias.to(h.dtype), h, w_vote.T, out=vote[s:e])
+                w_seg, b_seg = self.seg.weight.to(h.dtype).T, self.seg.bias.to(h.dtype)
+                w_vote, b_vote = self.vote.weight.to(h.dtype).T, self.vote.bias.to(h.dtype)
+            torch.addmm(b_seg, h, w_seg, out=seg[s:e])
+            torch.addmm(b_vote, h, w_vote, out=vote[s:e])
         assert seg is not None and vote is not None  # n > chunk here
         return seg, vote.view(-1, k, 3)
 

@@ -6,11 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fsd.config import EncoderConfig
 from fsd.model.layers import LinNormAct
 from fsd.model.seg_vote_head import SegVoteHead
 from fsd.model.sir import SIR
-from fsd.model.sst import SparseWindowEncoder
 
 
 def test_softmax_class_scores_equal_row_softmax():
@@ -74,47 +72,6 @@ def test_in_place_accumulation_keeps_gradients():
     torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
     for got, want in zip(grads, ref_grads, strict=True):
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
-
-
-@pytest.mark.parametrize("grouping", ["flat", "bucket", "flat-block"])
-def test_encoder_in_place_scatter_equals_per_window_attention(grouping):
-    """Every token's output equals plain attention over the tokens of its group (one group at a time), and
-    the in-place scatter of the groups' outputs keeps the input's gradient."""
-    torch.manual_seed(3)
-    cfg = EncoderConfig(
-        d_model=16,
-        num_heads=2,
-        num_blocks=1,
-        ffn_dim=32,
-        window=(4, 4),
-        grouping="flat" if grouping == "flat-block" else grouping,
-        flat_group=8,
-        flat_block=2 if grouping == "flat-block" else 0,
-        buckets=(4, 8, 16),
-        dropout=0.0,
-    )
-    enc = SparseWindowEncoder(16, cfg).eval()
-    coords = torch.unique(
-        torch.stack([torch.zeros(300).long(), *torch.randint(0, 24, (2, 300)), torch.zeros(300).long()], 1),
-        dim=0,
-    )
-    x = torch.randn(len(coords), 16, requires_grad=True)
-    layer = enc.layers[0]
-    groups, pos = enc.make_groups(coords, False, False)
-    got = layer.attend(x, pos, groups)
-    qkv = torch.cat([(x + pos) @ layer.qk.weight.T + layer.qk.bias, x @ layer.v.weight.T + layer.v.bias], 1)
-    want = torch.zeros_like(got)
-    heads, c = layer.num_heads, x.shape[1]
-    for grp in groups:
-        for row, valid in zip(grp.index, grp.valid_mask, strict=True):
-            idx = row[valid]
-            q, k, v = qkv[idx].view(len(idx), 3, heads, c // heads).unbind(1)
-            att = torch.softmax(torch.einsum("lhd,mhd->hlm", q, k) / (c // heads) ** 0.5, dim=-1)
-            want[idx] = torch.einsum("hlm,mhd->lhd", att, v).reshape(len(idx), c)
-    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    (gx,) = torch.autograd.grad(got.sum(), [x])
-    (wx,) = torch.autograd.grad(want.sum(), [x])
-    torch.testing.assert_close(gx, wx, atol=1e-4, rtol=1e-4)
 
 
 def test_model_runs_under_autocast(small_frames):

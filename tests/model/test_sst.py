@@ -28,8 +28,9 @@ def _oracle_attend(layer: WindowAttentionLayer, x, pos, groups):
     return out
 
 
-@pytest.mark.parametrize("grouping", ["bucket", "flat"])
+@pytest.mark.parametrize("grouping", ["bucket", "flat", "flat-block"])
 def test_window_attention_matches_per_group_oracle(grouping):
+    """Values and input gradients equal the oracle's (the groups' outputs are scattered in place)."""
     torch.manual_seed(0)
     cfg = EncoderConfig(
         d_model=16,
@@ -37,19 +38,24 @@ def test_window_attention_matches_per_group_oracle(grouping):
         num_blocks=1,
         ffn_dim=32,
         window=(4, 4),
-        grouping=grouping,
+        grouping="flat" if grouping == "flat-block" else grouping,
         buckets=(4, 8, 16),
         flat_group=8,
+        flat_block=2 if grouping == "flat-block" else 0,
     )
     enc = SparseWindowEncoder(16, cfg).eval()
     cells = torch.randperm(2 * 20 * 20)[:300]  # distinct (batch, ix, iy) cells
     coords = torch.stack([cells // 400, (cells % 400) // 20, cells % 20, torch.zeros_like(cells)], dim=1)
-    x = torch.randn(300, 16)
+    x = torch.randn(300, 16, requires_grad=True)
     for shifted in (False, True):
         groups, pos = enc.make_groups(coords, shifted, y_major=False)
         layer = enc.layers[int(shifted)]
         got = layer.attend(x, pos, groups)
-        torch.testing.assert_close(got, _oracle_attend(layer, x, pos, groups), atol=1e-5, rtol=1e-4)
+        want = _oracle_attend(layer, x, pos, groups)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+        (gx,) = torch.autograd.grad(got.sum(), [x])
+        (wx,) = torch.autograd.grad(want.sum(), [x])
+        torch.testing.assert_close(gx, wx, atol=1e-4, rtol=1e-4)
 
 
 def _groups_as_sets(coords: torch.Tensor, block: int) -> set[frozenset[tuple[int, ...]]]:
