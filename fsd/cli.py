@@ -39,6 +39,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="add group correction's reversed-heading head (correction.direction); with --init it starts untrained",
     )
+    tr.add_argument(
+        "--flat-block",
+        type=int,
+        default=None,
+        help="cut the encoder's flat attention groups per block of N x N windows (0: per sample); "
+        "overrides the preset's or the --init checkpoint's value",
+    )
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 

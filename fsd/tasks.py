@@ -36,10 +36,7 @@ def run_train(args):
         factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
     elif args.variant:
         cfg = cfg.with_variant(args.variant)
-    if getattr(args, "stage2_direction", False):
-        from dataclasses import replace
-
-        cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
+    cfg = train_overrides(cfg, getattr(args, "stage2_direction", False), getattr(args, "flat_block", None))
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -64,6 +61,19 @@ def run_train(args):
         preset_name=args.preset,
         model_factory=factory,
     )
+
+
+def train_overrides(cfg, stage2_direction: bool = False, flat_block: int | None = None):
+    """The architecture `fsd train` builds: cfg with --stage2-direction and --flat-block applied."""
+    from dataclasses import replace
+
+    if stage2_direction:
+        cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
+    if flat_block is not None:
+        if flat_block < 0:
+            raise SystemExit(f"--flat-block {flat_block}: must be >= 0")
+        cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=flat_block))
+    return cfg
 
 
 def predict_frames(detector, frames, batch_size: int = 4):

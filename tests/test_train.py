@@ -147,3 +147,16 @@ def test_graft_head_moves_one_module_and_its_switch(tmp_path):
         if k.startswith("correction.flip."):
             assert torch.equal(got[k], v), k
     assert model.cfg.correction.direction
+
+
+def test_train_overrides_set_the_flat_block_and_the_direction_head():
+    from fsd.tasks import train_overrides
+
+    base = PRESETS["cpu"]
+    assert train_overrides(base) == base
+    out = train_overrides(base, stage2_direction=True, flat_block=8)
+    assert out.encoder.flat_block == 8 and out.correction.direction
+    assert replace(out, encoder=base.encoder, correction=base.correction) == base  # nothing else changes
+    assert train_overrides(out, flat_block=0).encoder.flat_block == 0
+    with pytest.raises(SystemExit, match="flat-block"):
+        train_overrides(base, flat_block=-1)

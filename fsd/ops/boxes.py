@@ -22,6 +22,10 @@ PAIR_CHUNK = 1 << 20
 MAX_OCCUPANCY_CELLS = 1 << 24
 #: x-cells per half-width of a typical box's axis-aligned rectangle in points_in_boxes_pairs.
 X_CELLS_PER_HALF_BOX = 4.0
+#: y-quanta per x-cell width in points_in_boxes_pairs' integer sort key.
+Y_QUANTA_PER_CELL = 64
+#: With a per-box cap, candidates are first thinned by hash to about this many times the cap per box.
+CAP_PREFILTER = 4
 
 
 def box_corners_bev(boxes: Tensor) -> Tensor:
@@ -137,10 +141,17 @@ def points_in_boxes_pairs(
         near = torch.arange(num_points, device=device)
     if near.shape[0] == 0:
         return empty, empty.clone()
-    # One float64 key: (batch, x-cell) major, y minor; y_span keeps the rows apart.
+    # One integer key: (batch, x-cell) major, y in quanta of cell / Y_QUANTA_PER_CELL minor. An integer sort is
+    # several times faster than a float64 one (int32 where the keys fit). The queries' y-ranges widen to whole
+    # quanta, so the candidates are a superset and the exact test below decides.
+    quantum = cell / Y_QUANTA_PER_CELL
+    y_quanta = int(y_span / quantum) + 2
+    key_dtype = torch.int32 if num_samples * x_cells * y_quanta < (1 << 31) else torch.int64
     row = point_batch.index_select(0, near) * x_cells + ix.index_select(0, near)  # [N']
-    key = row.to(torch.float64) * y_span + (pts.index_select(0, near)[:, 1] - y0)  # [N']
-    sorted_key, order = torch.sort(key)
+    yq = torch.floor((pts.index_select(0, near)[:, 1] - y0) / quantum).to(
+        torch.int64
+    )  # [N'] in [0, y_quanta)
+    sorted_key, order = torch.sort((row * y_quanta + yq).to(key_dtype))
     order = near.index_select(0, order)  # sorted position -> point index
 
     outside_x = (bx[:, 0] + hx < x0) | (bx[:, 0] - hx - x0 >= x_cells * cell)  # [M]
@@ -152,62 +163,111 @@ def points_in_boxes_pairs(
         + torch.arange(q_box.shape[0], device=device)
         - q_first.index_select(0, q_box)
     )  # [Q]
-    q_row = (box_batch.index_select(0, q_box) * x_cells + q_cell).to(torch.float64)  # [Q]
+    q_row = box_batch.index_select(0, q_box) * x_cells + q_cell  # [Q]
     slab_x = x0 + q_cell.to(torch.float64) * cell  # [Q] left edge of the query's x-cell
     q_lo, q_hi = _slab_y_range(
         box_corners_bev(bx).index_select(0, q_box), slab_x - 1e-6, slab_x + cell + 1e-6
     )  # [Q] (lo > hi where the slab misses the rectangle: no candidates)
-    lo_key = q_row * y_span + (q_lo - 1e-6 - y0).clamp(min=0.0)
-    hi_key = q_row * y_span + (q_hi + 1e-6 - y0).clamp(max=y_span - 0.5)
+
+    def quanta(
+        y: Tensor,
+    ) -> Tensor:  # [Q] float64 -> the quantum holding y, clamped to the row (inf included)
+        return torch.floor(((y - y0) / quantum).clamp(0.0, y_quanta - 1.0)).to(torch.int64)
+
+    lo_key = (q_row * y_quanta + quanta(q_lo - 1e-6)).to(key_dtype)
+    hi_key = (q_row * y_quanta + quanta(q_hi + 1e-6)).to(key_dtype)
     start = torch.searchsorted(sorted_key, lo_key, side="left")  # [Q]
     stop = torch.searchsorted(sorted_key, hi_key, side="right")  # [Q]
     count = (stop - start).clamp_(min=0)  # [Q]
 
-    point_parts: list[Tensor] = []
-    box_parts: list[Tensor] = []
     # each box's test parameters in one table, gathered once per candidate: centre (3), cos, sin, half size (3)
     table = torch.cat([bx[:, :3], cos_b[:, None], sin_b[:, None], half], dim=1)  # [M, 8]
-    for local_q, cand_pos in expand_ranges(start, count, PAIR_CHUNK):
-        cand_point = order.index_select(0, cand_pos)  # [P]
-        cand_box = q_box.index_select(0, local_q)  # [P]
-        # the test of _inside, with each box's cos/sin/half size computed once per box; a candidate shares its
-        # box's sample by construction (the sorted key's row holds the batch)
-        par = table.index_select(0, cand_box)  # [P, 8]
-        keep = _inside_offsets(pts.index_select(0, cand_point) - par[:, :3], par[:, 3], par[:, 4], par[:, 5:])
-        point_parts.append(cand_point[keep])
-        box_parts.append(cand_box[keep])
-    if not point_parts:
-        return empty, empty.clone()
-    point_idx = torch.cat(point_parts)
-    box_idx = torch.cat(box_parts)
-    if max_points_per_box is not None:
+    cap = None if max_points_per_box is None else int(max_points_per_box)
+    sorted_hash = None
+    if cap is not None:
+        # a box keeps the cap points of smallest hash (of the index within the point's own sample, so a frame
+        # keeps the same points in any batch); hashed once per point, in sorted order
+        first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
+        first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
+        sorted_hash = spread_order(order - first.index_select(0, point_batch.index_select(0, order)))  # [N']
+
+    def members(counts: Tensor, bound: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The inside pairs among the candidates of counts [Q] (and, with bound [M], of hash < bound)."""
+        point_parts: list[Tensor] = []
+        box_parts: list[Tensor] = []
+        hash_parts: list[Tensor] = []
+        for local_q, cand_pos in expand_ranges(start, counts, PAIR_CHUNK):
+            cand_box = q_box.index_select(0, local_q)  # [P]
+            hashed = None
+            if sorted_hash is not None:
+                hashed = sorted_hash.index_select(0, cand_pos)  # [P]
+                if bound is not None:
+                    sel = torch.nonzero(hashed < bound.index_select(0, cand_box)).flatten()
+                    cand_pos, cand_box, hashed = cand_pos[sel], cand_box[sel], hashed[sel]
+            cand_point = order.index_select(0, cand_pos)  # [P]
+            # the test of _inside, with each box's cos/sin/half size computed once per box; a candidate shares
+            # its box's sample by construction (the sorted key's row holds the batch)
+            par = table.index_select(0, cand_box)  # [P, 8]
+            keep = _inside_offsets(
+                pts.index_select(0, cand_point) - par[:, :3], par[:, 3], par[:, 4], par[:, 5:]
+            )
+            point_parts.append(cand_point[keep])
+            box_parts.append(cand_box[keep])
+            if hashed is not None:
+                hash_parts.append(hashed[keep])
+        if not point_parts:
+            return empty, empty.clone(), (empty.clone() if sorted_hash is not None else None)
+        hashes = torch.cat(hash_parts) if hash_parts else None
+        return torch.cat(point_parts), torch.cat(box_parts), hashes
+
+    if cap is None:
+        point_idx, box_idx, _ = members(count, None)
+    else:
+        # Only the cap smallest hashes of each box's inside points matter. Test first just the candidates whose
+        # hash is below a per-box bound that about CAP_PREFILTER * cap of them pass: a box with at least cap
+        # inside points among those has its cap smallest among them (every inside point under the bound was
+        # tested), and any other box whose candidates the bound thinned is tested again in full.
+        box_cand = torch.zeros(num_boxes, dtype=torch.int64, device=device).index_add_(0, q_box, count)  # [M]
+        bound = (
+            ((CAP_PREFILTER * cap) * float(1 << 32) / box_cand.clamp(min=1).to(torch.float64))
+            .clamp(max=2.0**32)
+            .ceil()
+            .to(torch.int64)
+        )  # [M] hashes are < 2^32: a bound of 2^32 passes every candidate
+        point_idx, box_idx, hashed = members(count, bound)
+        assert hashed is not None
+        thinned = bound < (1 << 32)  # [M]
+        short = thinned & (torch.bincount(box_idx, minlength=num_boxes) < cap)  # [M]
+        if bool(short.any()):
+            redo = short.index_select(0, q_box)  # [Q]
+            p2, b2, h2 = members(torch.where(redo, count, 0), None)
+            assert h2 is not None
+            stay = ~short.index_select(0, box_idx)
+            point_idx = torch.cat([point_idx[stay], p2])
+            box_idx = torch.cat([box_idx[stay], b2])
+            hashed = torch.cat([hashed[stay], h2])
         per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
-        if int(per_box.max()) > int(max_points_per_box):
-            # rank within each box by the hash order and keep the lowest ranks, before the (box, point) sort,
-            # so that sort only sees the kept pairs. The hash is of the index within the point's own sample,
-            # so a frame keeps the same points in any batch.
-            cap = int(max_points_per_box)
-            first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
-            first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
-            local = point_idx - first.index_select(0, point_batch.index_select(0, point_idx))
-            hashed = spread_order(local)  # [P] uniform in [0, 2^32)
-            # Only the `cap` smallest hashes of each box matter: first drop the pairs above a per-box bound that
-            # about 2 * cap of its hashes pass. A box with fewer than cap survivors keeps all its pairs, so the
-            # cap smallest always survive and the result is the same as ranking every pair.
+        if point_idx.shape[0] > 0 and int(per_box.max()) > cap:
+            # rank within each box by the hash and keep the lowest ranks, before the (box, point) sort, so that
+            # sort only sees the kept pairs. First drop the pairs above a per-box bound that about 2 * cap of its
+            # hashes pass; a box with fewer than cap survivors keeps all its pairs, so the cap smallest always
+            # survive and the result is the same as ranking every pair.
             bound = ((2 * cap) * float(1 << 32) / per_box.clamp(min=1).to(torch.float64)).clamp(max=2.0**32)
             keep = hashed.to(torch.float64) < bound.index_select(0, box_idx)  # [P]
-            short = torch.bincount(box_idx[keep], minlength=num_boxes) < cap  # [M]
-            keep |= short.index_select(0, box_idx)
+            few = torch.bincount(box_idx[keep], minlength=num_boxes) < cap  # [M]
+            keep |= few.index_select(0, box_idx)
             point_idx, box_idx, hashed = point_idx[keep], box_idx[keep], hashed[keep]
             per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
-            order = torch.argsort(box_idx * (1 << 32) + hashed)  # keys are unique per pair
+            rank_order = torch.argsort(box_idx * (1 << 32) + hashed)  # keys are unique per pair
             box_start = torch.cumsum(per_box, 0) - per_box  # [M]
-            rank = torch.empty_like(order)
-            rank[order] = torch.arange(order.shape[0], device=device) - box_start.index_select(
-                0, box_idx.index_select(0, order)
+            rank = torch.empty_like(rank_order)
+            rank[rank_order] = torch.arange(rank_order.shape[0], device=device) - box_start.index_select(
+                0, box_idx.index_select(0, rank_order)
             )
             keep = rank < cap
             point_idx, box_idx = point_idx[keep], box_idx[keep]
+    if point_idx.shape[0] == 0:
+        return empty, empty.clone()
     perm = torch.argsort(box_idx * num_points + point_idx)
     point_idx = point_idx.index_select(0, perm)
     box_idx = box_idx.index_select(0, perm)

@@ -325,3 +325,64 @@ def test_capped_pairs_are_each_box_smallest_hashes(cap):
         want[rows[torch.argsort(key[rows])[:cap]]] = True
     p, b = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=cap)
     assert torch.equal(p, ep[want]) and torch.equal(b, eb[want])
+
+
+def _capped_oracle(ep, eb, cap):
+    key = spread_order(ep)
+    want = torch.zeros(len(ep), dtype=torch.bool)
+    for b in torch.unique(eb):
+        rows = (eb == b).nonzero().flatten()
+        want[rows[torch.argsort(key[rows])[:cap]]] = True
+    return ep[want], eb[want]
+
+
+@pytest.mark.parametrize("cap", [2, 16, 60])
+def test_capped_pairs_retest_boxes_the_hash_prefilter_left_short(monkeypatch, cap):
+    """Tall clutter above low boxes: most candidates fail the z test, so the hash prefilter leaves boxes with
+    fewer than cap inside points; those are tested again in full and the result is still each box's cap
+    smallest hashes."""
+    monkeypatch.setattr(box_ops, "CAP_PREFILTER", 1)
+    passes = []
+    real = box_ops.expand_ranges
+
+    def counting(start, count, chunk):
+        passes.append(int(count.sum()))
+        yield from real(start, count, chunk)
+
+    monkeypatch.setattr(box_ops, "expand_ranges", counting)
+    g = torch.Generator().manual_seed(5)
+    points = torch.rand(30000, 3, generator=g) * torch.tensor([20.0, 20.0, 30.0]) - torch.tensor(
+        [10.0, 10.0, 0.0]
+    )
+    boxes = _random_boxes(25, 4, spread=16.0).float()
+    boxes[:, 2], boxes[:, 5] = 1.0, 2.0  # z in [0, 2]: about 7% of the candidates are inside
+    boxes[:3, 3:5] *= 3
+    pb = torch.zeros(30000, dtype=torch.int64)
+    bb = torch.zeros(25, dtype=torch.int64)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    wp, wb = _capped_oracle(ep, eb, cap)
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=cap)
+    assert len(passes) == 2  # the second pass re-tested the short boxes
+    assert torch.equal(p, wp) and torch.equal(b, wb)
+
+
+def test_pairs_fall_back_to_int64_keys(monkeypatch):
+    """Keys that do not fit int32 (many samples, fine y quanta) use int64; the pairs are the dense mask's."""
+    monkeypatch.setattr(box_ops, "Y_QUANTA_PER_CELL", 1 << 22)
+    g = torch.Generator().manual_seed(9)
+    points = torch.rand(3000, 3, generator=g) * torch.tensor([30.0, 30.0, 3.0]) - torch.tensor(
+        [15.0, 15.0, 0.0]
+    )
+    pb = torch.randint(0, 3, (3000,), generator=g)
+    boxes = _random_boxes(30, 6, spread=25.0).float()
+    boxes[:, 2], boxes[:, 5] = 1.0, 2.0
+    bb = torch.randint(0, 3, (30,), generator=g)
+    p, b = points_in_boxes_pairs(points, pb, boxes, bb)
+    ep, eb = _dense_pairs(points, pb, boxes, bb)
+    assert len(ep) > 50
+    assert torch.equal(p, ep) and torch.equal(b, eb)
+    p7, b7 = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=7)
+    first = torch.tensor([int((pb == s).nonzero()[0]) for s in range(3)])
+    key = spread_order(ep - first[pb[ep]])
+    keep = [i for i in range(len(eb)) if int(((eb == eb[i]) & (key < key[i])).sum()) < 7]
+    assert torch.equal(p7, ep[keep]) and torch.equal(b7, eb[keep])
