@@ -13,7 +13,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsd.config import EncoderConfig
-from fsd.model.layers import accumulate_mm
 from fsd.ops.window import TokenGroups, bucket_groups, flat_groups, window_partition
 
 
@@ -53,23 +52,29 @@ class WindowAttentionLayer(nn.Module):
         """Attention of tokens x [V, C] within each group; returns [V, C]."""
         num_tokens, channels = x.shape
         heads = self.num_heads
-        # [q, k] = (x + pos) W_qk^T + b_qk and v = x W_v^T + b_v as two accumulating matmuls into one [V, 3C]
-        # buffer: x [W_qk; W_v]^T + pos [W_qk; 0]^T (no concatenations of [V, C] tensors)
-        w_qkv = torch.cat([self.qk.weight, self.v.weight], dim=0)  # [3C, C]
-        b_qkv = torch.cat([self.qk.bias, self.v.bias], dim=0)  # [3C]
-        w_pos = torch.cat([self.qk.weight, torch.zeros_like(self.v.weight)], dim=0)  # [3C, C]
-        qkv = accumulate_mm(torch.addmm(b_qkv, pos, w_pos.T), x, w_qkv.T)  # [V, 3C]
-        out = qkv.new_zeros(num_tokens + 1, channels)  # [V + 1, C]; padded queries land in row V
+        out: Tensor | None = None  # [V + 1, C] in the attention's dtype; padded queries land in row V
         for group in groups:
             num_groups, length = group.index.shape
             index = group.index.flatten()  # [G * L], padding = V
-            # padding keys are masked, so they may read any real row: clamp V to V - 1 instead of padding qkv
-            g = qkv.index_select(0, index.clamp_max(num_tokens - 1)).view(num_groups, length, 3, heads, -1)
-            gq, gk, gv = (g[:, :, i].transpose(1, 2) for i in range(3))  # [G, H, L, C/H]
+            # padding keys are masked, so they may read any real row: clamp V to V - 1 instead of padding x
+            src = index.clamp_max(num_tokens - 1)
+            xg = x.index_select(
+                0, src
+            )  # [G * L, C]: gather the C-channel tokens, then project in group order
+            # [q, k] = (x + pos) W_qk^T + b_qk, v = x W_v^T + b_v
+            qk = torch.addmm(self.qk.bias, xg + pos.index_select(0, src), self.qk.weight.T)  # [G * L, 2C]
+            v = torch.addmm(self.v.bias, xg, self.v.weight.T)  # [G * L, C]
+            qk = qk.view(num_groups, length, 2, heads, -1)
+            gq, gk = qk[:, :, 0].transpose(1, 2), qk[:, :, 1].transpose(1, 2)  # [G, H, L, C/H]
+            gv = v.view(num_groups, length, heads, -1).transpose(1, 2)  # [G, H, L, C/H]
             mask = group.valid_mask[:, None, None, :]  # [G, 1, 1, L]
             o = F.scaled_dot_product_attention(gq, gk, gv, attn_mask=mask)  # [G, H, L, C/H]
             o = o.transpose(1, 2).reshape(num_groups * length, channels)  # [G * L, C]
+            if out is None:
+                out = o.new_zeros(num_tokens + 1, channels)
             out.index_copy_(0, index, o)  # groups are disjoint; out is a fresh buffer no backward needs
+        if out is None:
+            return x.new_zeros(num_tokens, channels)
         return out[:num_tokens]  # [V, C]
 
     def forward(self, x: Tensor, pos: Tensor, groups: list[TokenGroups]) -> Tensor:
