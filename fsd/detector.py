@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -56,9 +58,24 @@ def split_output(out: FSDOutput, batch_size: int, class_names: tuple[str, ...]) 
 
 
 class Detector:
-    """A ready, eval-mode FSD with numpy in and `Detections` out."""
+    """A ready, eval-mode FSD with numpy in and `Detections` out.
 
-    def __init__(self, model: FSD | DenseDetector, preset: str, device: str, source: str) -> None:
+    On a CPU with several torch threads, a batch of clouds is run as `lanes` concurrent sub-batches, each with
+    an equal share of the threads (sample parallelism): the model's work is per point, and most of its kernels
+    are too small to keep several threads busy, so whole clouds in parallel use the cores better than the
+    threads of one kernel. Every cloud gets the same detections as alone (the model is batch-invariant).
+    lanes=None picks min(clouds, threads) on CPU and 1 elsewhere; lanes=1 turns it off.
+    """
+
+    def __init__(
+        self, model: FSD | DenseDetector, preset: str, device: str, source: str, lanes: int | None = None
+    ) -> None:
+        if lanes is not None and lanes < 1:
+            raise ValueError(f"lanes must be >= 1 or None, got {lanes}")
+        self.lanes = lanes
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_size = 0
+        self._pool_lock = threading.Lock()
         self.model = model.eval()
         self.cfg: FSDConfig = model.cfg
         self.preset = preset
@@ -68,11 +85,45 @@ class Detector:
         self.version = __version__
         self.class_names = model.cfg.class_names
 
-    @torch.inference_mode()
+    def lanes_for(self, num_clouds: int) -> int:
+        """How many concurrent sub-batches predict() uses for num_clouds clouds."""
+        threads = torch.get_num_threads()
+        if self.lanes is None:
+            lanes = threads if torch.device(self.device).type == "cpu" else 1
+        else:
+            lanes = self.lanes
+        return max(1, min(lanes, num_clouds, threads))
+
     def predict(self, clouds: list[np.ndarray]) -> list[Detections]:
         """Detections per cloud [N_i, F] float32 (x, y, z, intensity in [0, 1], canonical frame)."""
         if not clouds:
             return []
+        lanes = self.lanes_for(len(clouds))
+        if lanes == 1:
+            return self._predict_batch(clouds)
+        threads = torch.get_num_threads()
+        shards = [list(part) for part in np.array_split(np.arange(len(clouds)), lanes)]
+        share = max(1, threads // lanes)
+
+        def run(idx: list[int]) -> list[Detections]:
+            torch.set_num_threads(share)  # this worker thread's share of the cores
+            return self._predict_batch([clouds[i] for i in idx])
+
+        with self._pool_lock:
+            if self._pool is None or self._pool_size < lanes:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
+                self._pool = ThreadPoolExecutor(lanes, thread_name_prefix="fsd-lane")
+                self._pool_size = lanes
+            pool = self._pool
+        try:
+            results = list(pool.map(run, shards))
+        finally:
+            torch.set_num_threads(threads)  # the workers changed the process default new threads start with
+        return [det for part in results for det in part]
+
+    @torch.inference_mode()
+    def _predict_batch(self, clouds: list[np.ndarray]) -> list[Detections]:
         batch = make_batch(clouds, self.cfg.in_channels, self.device)
         return split_output(self.model(batch), len(clouds), self.class_names)
 
@@ -136,9 +187,11 @@ def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD | DenseDet
     return model, ckpt.get("preset", "custom"), str(path)
 
 
-def load_detector(path_or_preset: str = "cpu", device: str = "cpu", **overrides) -> Detector:
-    """A ready, eval-mode Detector from a checkpoint path or a preset name."""
+def load_detector(
+    path_or_preset: str = "cpu", device: str = "cpu", lanes: int | None = None, **overrides
+) -> Detector:
+    """A ready, eval-mode Detector from a checkpoint path or a preset name (lanes: see Detector)."""
     model, preset, source = load_model(path_or_preset, device)
     if overrides:
         model.cfg = replace(model.cfg, **overrides)
-    return Detector(model, preset, device, source)
+    return Detector(model, preset, device, source, lanes=lanes)
