@@ -29,6 +29,7 @@ NonFinitePolicy = Literal["reject", "drop"]
 _HEADER_LIMIT = 64 * 1024  # strings / arrays / maps in the header are tiny; bounds a hostile payload
 _MAX_MAP_ENTRIES = 64  # the header has 9 fields; a bigger map is hostile
 _INT_FIELDS = ("schema_version", "stamp_ns", "seq", "num_points")  # where a msgpack bool must be refused
+_POINTS_KEY = msgpack.packb("points")
 
 
 @dataclass(frozen=True)
@@ -90,25 +91,37 @@ def encode_cloud(
     seq: int,
     fields: tuple[str, ...] = ("x", "y", "z", "intensity"),
 ) -> bytes:
-    """msgpack payload of a PointCloudV1 from points [N, F] (converted to little-endian float32)."""
+    """msgpack payload of a PointCloudV1 from points [N, F] (converted to little-endian float32).
+
+    The header is validated as a PointCloudV1; the points are copied once, straight into the payload.
+    """
     pts = np.ascontiguousarray(points, dtype="<f4")
     if pts.ndim != 2 or pts.shape[1] != len(fields):
         raise ValueError(f"points must be [N, {len(fields)}] for fields {fields}, got {pts.shape}")
-    msg = PointCloudV1(
+    header = PointCloudV1(
         sensor_id=sensor_id,
         frame_id=frame_id,
         stamp_ns=stamp_ns,
         seq=seq,
         fields=tuple(fields),
         num_points=len(pts),
-        points=pts.tobytes(),
+        points=b"",  # placeholder: the bytes go in below without a tobytes() copy
     )
-    return encode_message(msg)
+    return _pack(header, pts.reshape(-1).view(np.uint8))  # [N * F * 4]
 
 
 def encode_message(msg: PointCloudV1) -> bytes:
     """msgpack payload of an already built PointCloudV1 (no validation beyond the model's own)."""
-    return msgpack.packb(
+    return _pack(msg, msg.points)
+
+
+def _pack(msg: PointCloudV1, points) -> bytes:
+    """The msgpack map of msg's header fields then ``points`` (any C-contiguous buffer) as a bin.
+
+    Byte for byte what ``msgpack.packb`` of the whole map gives (tests/service/test_codec.py), but the
+    points are copied once (by the join) instead of three times (tobytes, packer buffer, result).
+    """
+    head = msgpack.packb(
         {
             "schema_version": msg.schema_version,
             "sensor_id": msg.sensor_id,
@@ -118,10 +131,19 @@ def encode_message(msg: PointCloudV1) -> bytes:
             "fields": list(msg.fields),
             "dtype": msg.dtype,
             "num_points": msg.num_points,
-            "points": msg.points,
         },
         use_bin_type=True,
-    )
+    )  # a fixmap of 8 entries: 0x88, then the pairs
+    n = memoryview(points).nbytes
+    if n < 1 << 8:
+        bin_header = b"\xc4" + n.to_bytes(1, "big")
+    elif n < 1 << 16:
+        bin_header = b"\xc5" + n.to_bytes(2, "big")
+    elif n < 1 << 32:
+        bin_header = b"\xc6" + n.to_bytes(4, "big")
+    else:
+        raise ValueError(f"points of {n} bytes do not fit a msgpack bin (< 4 GiB)")
+    return b"".join((b"\x89", head[1:], _POINTS_KEY, bin_header, points))  # fixmap of 9 entries
 
 
 def _reject_ext(code: int, data: bytes) -> None:
@@ -225,8 +247,11 @@ def decode_cloud(
 
 
 def _finite_rows(points: np.ndarray) -> np.ndarray | None:
-    """Mask [N] bool of rows without NaN/Inf, or None when every value is finite (the fast common case)."""
-    finite = np.isfinite(points)  # [N, F]
-    if finite.all():
+    """Mask [N] bool of rows without NaN/Inf, or None when every value is finite (the fast common case).
+
+    The common case reads the points twice (min, max: NaN propagates through both, +Inf shows in the max,
+    -Inf in the min) and allocates nothing; only a cloud that holds a non-finite value builds the mask.
+    """
+    if points.size == 0 or (np.isfinite(points.min()) and np.isfinite(points.max())):
         return None
-    return finite.all(axis=1)
+    return np.isfinite(points).all(axis=1)

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.codec import CloudRejected, CodecLimits, decode_cloud, encode_cloud
+from schemas import PointCloudV1
+from service.codec import CloudRejected, CodecLimits, decode_cloud, encode_cloud, encode_message
 
 
 def _header(**over) -> dict:
@@ -72,6 +73,50 @@ def test_wire_bytes_are_little_endian_float32_row_major() -> None:
     raw = msgpack.unpackb(encode_cloud(pts, "a", "f", 0, 0))
     assert raw["points"] == pts.astype("<f4").tobytes()
     assert set(raw) == set(_header())
+
+
+def _packb_reference(msg: PointCloudV1) -> bytes:
+    """The payload as msgpack.packb of the whole map gives it (what the one-copy encoder must match)."""
+    head = msg.model_dump()
+    head["fields"] = list(head["fields"])
+    return msgpack.packb(head, use_bin_type=True)
+
+
+@pytest.mark.parametrize("nbytes", [0, 12, 252, 255, 256, 65532, 65535, 65536, 1_600_000])
+def test_encoder_bytes_equal_packb_of_the_whole_map(nbytes: int) -> None:
+    """Every bin header width (bin8 / bin16 / bin32 and their edges): the same bytes as msgpack.packb."""
+    raw = np.random.default_rng(nbytes).integers(0, 256, nbytes, dtype=np.uint8).tobytes()
+    msg = PointCloudV1(
+        sensor_id="s",
+        frame_id="f",
+        stamp_ns=2**63 - 1,
+        seq=5,
+        fields=("x", "y", "z"),
+        num_points=0,
+        points=raw,
+    )
+    assert encode_message(msg) == _packb_reference(msg)
+    if nbytes % 12 == 0:
+        pts = np.frombuffer(raw, "<f4").reshape(-1, 3)
+        got = encode_cloud(pts, "s", "f", 2**63 - 1, 5, fields=("x", "y", "z"))
+        assert got == _packb_reference(msg.model_copy(update={"num_points": len(pts)}))
+
+
+def test_encoder_validates_the_header() -> None:
+    with pytest.raises(ValueError):
+        encode_cloud(np.zeros((1, 4), np.float32), "bad/id", "f", 0, 0)
+    with pytest.raises(ValueError):
+        encode_cloud(np.zeros((1, 4), np.float32), "a", "", 0, 0)
+
+
+def test_one_nonfinite_value_anywhere_is_found() -> None:
+    """The all-finite check is exact: a single NaN / Inf / -Inf at any row and column is caught."""
+    for bad in (np.nan, np.inf, -np.inf):
+        for row, col in ((0, 0), (499, 3), (250, 1), (999, 2)):
+            pts = np.random.default_rng(0).normal(size=(1000, 4)).astype(np.float32)
+            pts[row, col] = bad
+            err = _rejection(encode_cloud(pts, "a", "f", 0, 0))
+            assert (err.code, err.field) == ("nonfinite", "points") and "1 of 1000" in err.reason
 
 
 @pytest.mark.parametrize(
