@@ -4,7 +4,7 @@
         --write fsd/weights/cpu.pt
 
 Tries other foreground score thresholds (a uniform scale, then per class by coordinate descent), then one at
-a time longer car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or
+a time the per-voxel foreground cap and a 4x larger one, longer car/large-vehicle CCL link distances and the final score (the IoU branch, as the paper, or
 sqrt(stage-1 score x IoU)), then tighter latency caps (kept if within 0.5 AP). Each candidate is scored by
 the mean of the quality-target APs (car / truck / bus 3D@0.5, pedestrian / cyclist 3D@0.25); one row per
 candidate is printed, and --write saves the checkpoint with the best settings in its config (weights
@@ -59,7 +59,12 @@ def main() -> None:
             base,
             test=replace(base.test, final_score=settings["final_score"]),
             grouping=replace(
-                g, score_thresh=thr, link_dist=links, max_groups=settings.get("max_groups", g.max_groups)
+                g,
+                score_thresh=thr,
+                link_dist=links,
+                max_groups=settings.get("max_groups", g.max_groups),
+                max_fg_per_class=settings.get("max_fg_per_class", g.max_fg_per_class),
+                fg_cap=settings.get("fg_cap", g.fg_cap),
             ),
             correction=replace(
                 base.correction,
@@ -105,8 +110,14 @@ def main() -> None:
             )
             if row["objective"] > best_row["objective"]:
                 best_row = row
-    # 2. then, one at a time: longer vehicle links, the other final score
-    options: dict[str, tuple[object, ...]] = {"vehicle_link_scale": (1.5,)}
+    # 2. then, one at a time: the per-voxel foreground cap or a larger one (the score cap keeps a frame's
+    #    highest-scoring points of a class, so a few near cars with thousands of points each can take it all
+    #    and leave the other cars of the frame without foreground), longer vehicle links, the other final score
+    options: dict[str, tuple[object, ...]] = {
+        "fg_cap": tuple(m for m in ("voxel",) if m != base.grouping.fg_cap),
+        "max_fg_per_class": (4 * base.grouping.max_fg_per_class,),
+        "vehicle_link_scale": (1.5,),
+    }
     if base.variant == "full":
         options["final_score"] = ("product" if base.test.final_score == "iou" else "iou",)
     for key, values in options.items():

@@ -75,6 +75,11 @@ class GroupingConfig:
     max_fg_per_class: int = 8000  # cap of foreground points per class per frame (latency guard)
     max_groups: int = 500  # cap of groups per frame
     cap_by: Literal["size", "score"] = "size"  # which groups the cap keeps: largest, or best mean fg score
+    # how a class's foreground over max_fg_per_class is cut: "score" keeps the frame's highest scores (a few near
+    # objects with thousands of points can take the whole cap); "voxel" first keeps at most k points per voxel
+    # (k in 64, 32, ..., 1, the largest that fits the cap; chosen by a fixed hash), which thins dense near objects
+    # and leaves sparse far ones whole, then cuts by score what is still over
+    fg_cap: Literal["score", "voxel"] = "score"
 
 
 @dataclass(frozen=True)

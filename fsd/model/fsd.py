@@ -136,7 +136,9 @@ class FSD(nn.Module):
         timer.mark("heads")
         step = targets.step if (targets is not None and self.training) else None
         xyz = pts.points[:, :3]
-        groups = group_points(xyz, pts.batch_idx, pts.class_scores, pts.votes, cfg.grouping, step)
+        groups = group_points(
+            xyz, pts.batch_idx, pts.class_scores, pts.votes, cfg.grouping, step, pts.point_to_voxel
+        )
         stats.update(fg_points=float(len(groups.point_idx)), groups=float(groups.num_groups))
         timer.mark("grouping")
         stage1, group_losses = self._recognise(pts, groups, targets)

@@ -14,17 +14,41 @@ from torch import Tensor
 
 from fsd.config import GroupingConfig
 from fsd.model.types import Groups
+from fsd.ops.boxes import spread_order
 from fsd.ops.ccl import connected_components
 from fsd.ops.runs import pack_keys, rank_within
 from fsd.ops.segment import segment_count, segment_mean, unique_ids
 
+#: Points per voxel the "voxel" foreground cap tries, largest first.
+VOXEL_CAP_STEPS = (64, 32, 16, 8, 4, 2, 1)
+
+
+def thin_by_voxel(idx: Tensor, sample: Tensor, voxel: Tensor, first: Tensor, cap: int) -> Tensor:
+    """Foreground candidates idx [P] (sample [P], voxel [P] of each) thinned to at most k per voxel, with k per
+    sample the largest of VOXEL_CAP_STEPS whose survivors fit the cap (else 1). Points are ranked inside their
+    voxel by a fixed hash of their index within the sample (first [S]: each sample's first point index), so a
+    frame keeps the same points alone or in a batch. Returns the kept candidates, in their order."""
+    rank = rank_within(voxel, -spread_order(idx - first[sample]))  # [P] 0 = the voxel's smallest hash
+    num_samples = len(first)
+    k = torch.ones(num_samples, dtype=torch.long, device=idx.device)  # [S]
+    for step in reversed(VOXEL_CAP_STEPS):  # ascending: the last k that fits wins
+        fits = torch.bincount(sample[rank < step], minlength=num_samples) <= cap  # [S]
+        k = torch.where(fits, step, k)
+    return idx[rank < k[sample]]
+
 
 def foreground_mask(
-    scores: Tensor, batch_idx: Tensor, cls: int, cfg: GroupingConfig, step: int | None
+    scores: Tensor,
+    batch_idx: Tensor,
+    cls: int,
+    cfg: GroupingConfig,
+    step: int | None,
+    point_voxel: Tensor | None = None,
 ) -> Tensor:
     """Indices [P] int64 of the foreground points of one class, from sigmoid scores [N].
 
-    At most `max_fg_per_class` per sample are kept (the highest-scoring ones).
+    At most `max_fg_per_class` per sample are kept: the highest-scoring ones, after a per-voxel thinning when
+    cfg.fg_cap is "voxel" (point_voxel [N]: each point's voxel id, required then).
     """
     if step is not None and step < cfg.warmup_steps:
         k = min(cfg.warmup_topk[cls], len(scores))
@@ -35,6 +59,12 @@ def foreground_mask(
             buffer = cfg.buffer * max(0.0, 1.0 - (step - cfg.warmup_steps) / cfg.buffer_steps)
         idx = torch.nonzero(scores > cfg.score_thresh[cls] + buffer).flatten()
     cap = cfg.max_fg_per_class
+    if len(idx) > cap and cfg.fg_cap == "voxel":
+        if point_voxel is None:
+            raise ValueError('fg_cap "voxel" needs the points\' voxel ids')
+        first = torch.full((int(batch_idx.max()) + 1,), len(batch_idx), dtype=torch.long, device=idx.device)
+        first.scatter_reduce_(0, batch_idx, torch.arange(len(batch_idx), device=idx.device), "amin")
+        idx = thin_by_voxel(idx, batch_idx[idx], point_voxel[idx], first, cap)
     if len(idx) > cap:
         # the `cap` highest scores of each sample: one top-k per sample over its own candidates (in index
         # order), so a frame keeps the same points alone or in a batch; cheaper than ranking every candidate
@@ -77,11 +107,13 @@ def group_points(
     offsets: Tensor,
     cfg: GroupingConfig,
     step: int | None,
+    point_voxel: Tensor | None = None,
 ) -> Groups:
     """Class-aware groups from points xyz [N, 3], class scores [N, K] (probabilities), offsets [N, K, 3].
 
     When a frame has more than `max_groups` groups, the largest ones (cap_by "size") or those with the highest
-    mean foreground score (cap_by "score") are kept.
+    mean foreground score (cap_by "score") are kept. point_voxel [N] (each point's voxel id) is needed by
+    cfg.fg_cap "voxel".
     """
     device = xyz.device
     scores = scores.detach()
@@ -89,7 +121,7 @@ def group_points(
     idx_parts, comp_parts, cls_parts, voted_parts, score_parts = [], [], [], [], []
     comp_offset = 0
     for c in range(scores.shape[1]):
-        fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step)  # [P_c]
+        fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step, point_voxel)  # [P_c]
         if len(fg) == 0:
             continue
         voted = xyz[fg] + offsets[fg, c]  # [P_c, 3]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import pytest
 import torch
 
 from fsd.config import GroupingConfig
@@ -51,3 +52,48 @@ def test_group_cap_keeps_the_best_scored_groups_not_the_largest():
         xyz, torch.zeros(46, dtype=torch.long), scores, offsets, replace(cfg, max_groups=5), None
     )
     assert uncapped.num_groups == 2
+
+
+def _near_and_far(offset_voxel: int = 0):
+    """One frame: a dense near object (20 voxels x 60 points, high scores) and 300 sparse far points, one per
+    voxel (lower scores)."""
+    near_vox = torch.arange(20).repeat_interleave(60)  # [1200]
+    far_vox = 100 + torch.arange(300)  # [300]
+    voxel = torch.cat([near_vox, far_vox]) + offset_voxel
+    scores = torch.cat([torch.full((1200,), 0.99), torch.full((300,), 0.6)])
+    return scores, voxel
+
+
+def test_voxel_cap_thins_dense_objects_and_keeps_sparse_ones_whole():
+    scores, voxel = _near_and_far()
+    batch = torch.zeros(1500, dtype=torch.long)
+    cfg = replace(GroupingConfig(), score_thresh=(0.3,) * 5, max_fg_per_class=500)
+    by_score = foreground_mask(scores, batch, 0, cfg, step=None)
+    assert int((by_score >= 1200).sum()) == 0  # the score cap gives the whole cap to the near object
+    got = foreground_mask(scores, batch, 0, replace(cfg, fg_cap="voxel"), None, voxel)
+    assert len(got) <= 500
+    assert torch.equal(got[got >= 1200], torch.arange(1200, 1500))  # every sparse point kept
+    per_voxel = torch.bincount(voxel[got[got < 1200]], minlength=20)
+    assert int(per_voxel.min()) == int(per_voxel.max()) == 8  # 20 x 8 + 300 fits 500; 20 x 16 + 300 does not
+    # a frame keeps the same points alone and after another frame in a batch
+    s2, v2 = _near_and_far(offset_voxel=1000)
+    both = foreground_mask(
+        torch.cat([s2, scores]),
+        torch.cat([torch.zeros(1500, dtype=torch.long), torch.ones(1500, dtype=torch.long)]),
+        0,
+        replace(cfg, fg_cap="voxel"),
+        None,
+        torch.cat([v2, voxel + 5000]),
+    )
+    assert torch.equal(both[both >= 1500] - 1500, got)
+    # under the cap nothing is thinned; without voxel ids the voxel cap refuses
+    assert (
+        len(
+            foreground_mask(
+                scores, batch, 0, replace(cfg, fg_cap="voxel", max_fg_per_class=2000), None, voxel
+            )
+        )
+        == 1500
+    )
+    with pytest.raises(ValueError, match="voxel"):
+        foreground_mask(scores, batch, 0, replace(cfg, fg_cap="voxel"), None)
