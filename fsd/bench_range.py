@@ -4,13 +4,15 @@ Both models run in ONE process on the SAME clouds, cropped to |x|, |y| <= R for 
 model's grid is set to +-R (it covers the whole perception range, so its cost follows the area); FSD keeps
 its preset's range (its cost follows the points, not the range). For each (input, sparsity, range, model):
 median and p90 latency over `runs` timed forwards after `warmup` untimed ones (the two models alternate, so
-background load hits both alike), the peak memory of one timed forward, and the points / non-empty voxels
-the model saw.
+background load hits both alike), the peak memory of one more forward after all timed ones, and the points /
+non-empty voxels the model saw.
 
 Peak memory is measured the same way for both models. CPU: peak RSS above the RSS just before the forward:
 the kernel's high-water mark is reset through /proc/self/clear_refs and read from VmHWM, and glibc's mmap
 threshold is pinned at 64 KiB (mallopt) so freed tensors go back to the OS at once instead of being kept in
-the heap (tracemalloc does not see torch's allocations). CUDA: torch.cuda.max_memory_allocated minus the
+the heap (tracemalloc does not see torch's allocations). The pin comes only after every timed run: pinned, each
+large allocation is a fresh mmap, page-faulted on first touch, which slows both models (FSD, with many mid-size
+tensors, most). CUDA: torch.cuda.max_memory_allocated minus the
 allocation before the forward.
 
 Inputs: the real Argoverse 2 sweep in ../shared/data/real/av2 when present (or --input FILE) and simulated
@@ -195,10 +197,13 @@ def crop(points: np.ndarray, range_m: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------------------
 def _pin_malloc() -> bool:
-    """Fix glibc's mmap threshold at 64 KiB so freed tensors return to the OS (RSS tracks live memory)."""
+    """Fix glibc's mmap threshold at 64 KiB so freed tensors return to the OS (RSS tracks live memory), and hand
+    back the free heap the timed runs left (malloc_trim), so later allocations do not hide in it."""
     try:
         libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(-3, 64 * 1024))  # M_MMAP_THRESHOLD
+        ok = bool(libc.mallopt(-3, 64 * 1024))  # M_MMAP_THRESHOLD
+        libc.malloc_trim(0)
+        return ok
     except (OSError, AttributeError):
         return False
 
@@ -271,8 +276,6 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
-    pinned = _pin_malloc() if device.type == "cpu" else False
-    mem = PeakMemory(device)
 
     import warnings
 
@@ -291,7 +294,7 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
     dense_base = DenseDetector(with_range(base_cfg, max(ranges)), dense_cfg).to(device).eval()
     dense_state = dense_base.state_dict()
 
-    rows = []
+    cases = []  # (input, sparsity, range, batch)
     for inp in inputs:
         for sparsity in sparsities:
             if sparsity == "corridor" and inp.kind != "sim":
@@ -305,19 +308,34 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
                     1,
                     profile=True,  # per-stage wall times; on CPU this adds no synchronisation
                 )
-                dense = DenseDetector(with_range(base_cfg, r), dense_cfg).to(device).eval()
-                dense.load_state_dict(dense_state)
-                models = {"fsd": fsd_model, "dense": dense}
-                rows.extend(_time_pair(models, batch, args.warmup, args.runs, mem, device, inp, sparsity, r))
-                del dense, models
-                print(
-                    f"  {inp.name} {sparsity:8s} R={r:5.0f} m  "
-                    + "  ".join(
-                        f"{x['model']} {x['median_ms']:8.1f} ms {x['peak_mem_mb']:7.1f} MB" for x in rows[-2:]
-                    ),
-                    file=sys.stderr,
-                    flush=True,
-                )
+                cases.append((inp, sparsity, r, batch))
+
+    def models_at(r: float) -> dict:
+        dense = DenseDetector(with_range(base_cfg, r), dense_cfg).to(device).eval()
+        dense.load_state_dict(dense_state)
+        return {"fsd": fsd_model, "dense": dense}
+
+    # 1. latency, with the allocator as a user runs it
+    rows = []
+    for inp, sparsity, r, batch in cases:
+        rows.extend(_time_pair(models_at(r), batch, args.warmup, args.runs, device, inp, sparsity, r))
+        print(
+            f"  {inp.name} {sparsity:8s} R={r:5.0f} m  "
+            + "  ".join(f"{x['model']} {x['median_ms']:8.1f} ms" for x in rows[-2:]),
+            file=sys.stderr,
+            flush=True,
+        )
+    # 2. peak memory of one more forward per case, after every timed run: glibc's mmap threshold is pinned only
+    #    now, since pinned it makes each large allocation a fresh mmap (page faults on first touch) and would
+    #    slow the timed runs of both models
+    pinned = _pin_malloc() if device.type == "cpu" else False
+    mem = PeakMemory(device)
+    for i, (_, _, r, batch) in enumerate(cases):
+        for row, (name, model) in zip(rows[2 * i : 2 * i + 2], models_at(r).items(), strict=True):
+            assert row["model"] == name
+            with torch.inference_mode():
+                model(batch)  # the dense grid of this range allocated once before the measured call
+                row["peak_mem_mb"] = mem.measure(lambda model=model, batch=batch: model(batch))
     return {
         "device": _device_name(device, args.threads),
         "input": ", ".join(f"{i.name} ({len(i.points)} points)" for i in inputs),
@@ -349,19 +367,16 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
     }
 
 
-def _time_pair(
-    models: dict, batch: PointBatch, warmup: int, runs: int, mem: PeakMemory, device, inp, sparsity, r
-):
-    """Warm up both models, then alternate timed runs; the first timed run of each also records peak memory."""
+def _time_pair(models: dict, batch: PointBatch, warmup: int, runs: int, device, inp, sparsity, r):
+    """Warm up both models, then alternate timed runs (peak memory is filled in later)."""
     times: dict[str, list[float]] = {name: [] for name in models}
-    peak = {}
     stats = {}
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     with torch.inference_mode():
         for model in models.values():
             for _ in range(warmup):
                 model(batch)
-        for i in range(runs):
+        for _ in range(runs):
             for name, model in models.items():
                 out: dict[str, Any] = {}
 
@@ -372,10 +387,7 @@ def _time_pair(
                     sync()
                     out["ms"] = (time.perf_counter() - t0) * 1000
 
-                if i == 0:
-                    peak[name] = mem.measure(fwd)
-                else:
-                    fwd()
+                fwd()
                 times[name].append(out["ms"])
                 stats[name] = out["o"].stats
                 del out
@@ -389,7 +401,7 @@ def _time_pair(
             "range_m": r,
             "median_ms": statistics.median(times[name]),
             "p90_ms": _percentile(times[name], 90),
-            "peak_mem_mb": peak[name],
+            "peak_mem_mb": float("nan"),
             "points": int(s["points"]),
             "voxels": int(s["voxels"]),
             "times_ms": times[name],
