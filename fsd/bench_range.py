@@ -4,15 +4,15 @@ Both models run in ONE process on the SAME clouds, cropped to |x|, |y| <= R for 
 model's grid is set to +-R (it covers the whole perception range, so its cost follows the area); FSD keeps
 its preset's range (its cost follows the points, not the range). For each (input, sparsity, range, model):
 median and p90 latency over `runs` timed forwards after `warmup` untimed ones (the two models alternate, so
-background load hits both alike), the peak memory of one more forward after all timed ones, and the points /
-non-empty voxels the model saw.
+background load hits both alike), the peak memory of one forward (measured before any timing), and the
+points / non-empty voxels the model saw.
 
 Peak memory is measured the same way for both models. CPU: peak RSS above the RSS just before the forward:
 the kernel's high-water mark is reset through /proc/self/clear_refs and read from VmHWM, and glibc's mmap
 threshold is pinned at 64 KiB (mallopt) so freed tensors go back to the OS at once instead of being kept in
-the heap (tracemalloc does not see torch's allocations). The pin comes only after every timed run: pinned, each
-large allocation is a fresh mmap, page-faulted on first touch, which slows both models (FSD, with many mid-size
-tensors, most). CUDA: torch.cuda.max_memory_allocated minus the
+the heap (tracemalloc does not see torch's allocations). The pin holds only for the memory pass, which runs
+first: pinned, each large allocation is a fresh mmap, page-faulted on first touch, which slows both models (FSD,
+with many mid-size tensors, most), so the timed runs use glibc's warmed-up thresholds (32 MiB mmap, 64 MiB trim). CUDA: torch.cuda.max_memory_allocated minus the
 allocation before the forward.
 
 Inputs: the real Argoverse 2 sweep in ../shared/data/real/av2 when present (or --input FILE) and simulated
@@ -197,15 +197,20 @@ def crop(points: np.ndarray, range_m: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------------------
 def _pin_malloc() -> bool:
-    """Fix glibc's mmap threshold at 64 KiB so freed tensors return to the OS (RSS tracks live memory), and hand
-    back the free heap the timed runs left (malloc_trim), so later allocations do not hide in it."""
+    """Fix glibc's mmap threshold at 64 KiB so freed tensors return to the OS (RSS tracks live memory)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
-        ok = bool(libc.mallopt(-3, 64 * 1024))  # M_MMAP_THRESHOLD
-        libc.malloc_trim(0)
-        return ok
+        return bool(libc.mallopt(-3, 64 * 1024))  # M_MMAP_THRESHOLD
     except (OSError, AttributeError):
         return False
+
+
+def _unpin_malloc() -> None:
+    """Undo _pin_malloc with the values glibc's dynamic thresholds settle at once a program has freed large
+    blocks (mmap threshold 32 MiB, trim threshold twice that); an explicit mallopt turns the dynamic rule off."""
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallopt(-3, 32 * 1024 * 1024)  # M_MMAP_THRESHOLD
+    libc.mallopt(-1, 64 * 1024 * 1024)  # M_TRIM_THRESHOLD
 
 
 def _status_kb(field: str) -> int:
@@ -315,7 +320,19 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
         dense.load_state_dict(dense_state)
         return {"fsd": fsd_model, "dense": dense}
 
-    # 1. latency, with the allocator as a user runs it
+    # 1. peak memory of one forward per case (after one untimed one), glibc's mmap threshold pinned at 64 KiB
+    pinned = _pin_malloc() if device.type == "cpu" else False
+    mem = PeakMemory(device)
+    peaks = []
+    for _, _, r, batch in cases:
+        with torch.inference_mode():
+            for model in models_at(r).values():
+                model(batch)
+                peaks.append(mem.measure(lambda model=model, batch=batch: model(batch)))
+    # 2. latency, with the allocator back at glibc's warmed-up defaults: pinned, each large allocation is a
+    #    fresh mmap, page-faulted on first touch, which slows both models (FSD, with many mid-size tensors, most)
+    if pinned:
+        _unpin_malloc()
     rows = []
     for inp, sparsity, r, batch in cases:
         rows.extend(_time_pair(models_at(r), batch, args.warmup, args.runs, device, inp, sparsity, r))
@@ -325,17 +342,8 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
             file=sys.stderr,
             flush=True,
         )
-    # 2. peak memory of one more forward per case, after every timed run: glibc's mmap threshold is pinned only
-    #    now, since pinned it makes each large allocation a fresh mmap (page faults on first touch) and would
-    #    slow the timed runs of both models
-    pinned = _pin_malloc() if device.type == "cpu" else False
-    mem = PeakMemory(device)
-    for i, (_, _, r, batch) in enumerate(cases):
-        for row, (name, model) in zip(rows[2 * i : 2 * i + 2], models_at(r).items(), strict=True):
-            assert row["model"] == name
-            with torch.inference_mode():
-                model(batch)  # the dense grid of this range allocated once before the measured call
-                row["peak_mem_mb"] = mem.measure(lambda model=model, batch=batch: model(batch))
+    for row, peak in zip(rows, peaks, strict=True):
+        row["peak_mem_mb"] = peak
     return {
         "device": _device_name(device, args.threads),
         "input": ", ".join(f"{i.name} ({len(i.points)} points)" for i in inputs),
@@ -368,7 +376,7 @@ def run_benchmark(inputs: list[BenchInput], ranges: list[float], sparsities: lis
 
 
 def _time_pair(models: dict, batch: PointBatch, warmup: int, runs: int, device, inp, sparsity, r):
-    """Warm up both models, then alternate timed runs (peak memory is filled in later)."""
+    """Warm up both models, then alternate timed runs (peak memory is measured separately)."""
     times: dict[str, list[float]] = {name: [] for name in models}
     stats = {}
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)

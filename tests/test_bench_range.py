@@ -1,4 +1,4 @@
-"""`fsd bench range` end to end on a small cloud: both models timed at each range, memory measured after."""
+"""`fsd bench range` end to end on a small cloud: peak memory of both models at each range, then their latency."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from fsd.bench_range import main
 
 
-def test_bench_range_times_both_models_and_measures_memory_after(tmp_path):
+def test_bench_range_times_both_models_and_measures_their_memory(tmp_path):
     rng = np.random.default_rng(0)
     cloud = rng.uniform([-20, -20, -0.2, 0], [20, 20, 2.0, 1], size=(6000, 4)).astype(np.float32)
     src = tmp_path / "cloud.npy"
