@@ -11,8 +11,6 @@ Threads (DESIGN.md house rule 9: zenoh is an edge):
 - the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, publish
   each cloud's DetectionsV1 and LatencyV1 (no hand-off to another thread: one less wake-up per frame),
   and for a ROS 2 input also a vision_msgs/msg/Detection3DArray on the ROS output topic.
-- the heap-trim thread returns freed heap memory to the OS (malloc_trim) when the predictor thread asks
-  between batches, so the next cloud never waits behind a trim (service.memory).
 - the outbox thread publishes errors (queued by the subscriber callback), health every period, and
   replies to health queries (queued by the queryable callback) on the concrete key.
 - the main thread opens the session, waits for a signal and runs the lifecycle
@@ -107,8 +105,7 @@ class Worker:
         self._errors_pending = 0
         self._errors_lock = threading.Lock()
         self._mounts = SensorMounts(settings, on_update=self._mount_updated)  # predictor thread only
-        # asked by the predictor thread between batches; trims on a thread of its own (service.memory)
-        self._heap = HeapTrimmer(settings.heap_trim_period_s, background=True)
+        self._heap = HeapTrimmer(settings.heap_trim_period_s)  # predictor thread only
         self._draining = threading.Event()
         # Held while a batch's results are published; once _abandoned is set (the drain timed out and its
         # in-flight clouds were counted as dropped) the predictor thread publishes nothing more.
@@ -312,7 +309,6 @@ class Worker:
         self._close()
 
     def _close(self) -> None:
-        self._heap.close()
         for token in self._ros_graph:
             token.undeclare()
         self._ros_graph = []
@@ -522,7 +518,7 @@ class Worker:
             )
             if batch:
                 self._run_batch(batch)
-                self._heap.maybe_trim()  # between batches, off this thread: RSS follows live memory
+                self._heap.maybe_trim()  # between batches: RSS follows live memory (service.memory)
             elif self._draining.is_set():
                 return
 

@@ -37,38 +37,3 @@ def test_setting_and_flag():
     assert load_worker_settings(heap_trim_period_s=args.heap_trim_period_s).heap_trim_period_s == 0.0
     with pytest.raises(StartupError, match="heap_trim_period_s"):
         load_worker_settings(heap_trim_period_s=-1.0)
-
-
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="malloc_trim is glibc's")
-def test_background_trims_run_on_their_own_thread():
-    """background=True: maybe_trim only asks; the trim runs on the fsd-heap-trim thread, once per request."""
-    import threading
-
-    trimmer = HeapTrimmer(5.0, background=True)
-    callers: list[str] = []
-    real = trimmer._trim
-    assert real is not None
-
-    def recording_trim(pad: int) -> int:
-        callers.append(threading.current_thread().name)
-        return real(pad)
-
-    trimmer._trim = recording_trim
-    start = trimmer._last
-    assert not trimmer.maybe_trim(start + 1.0)
-    assert trimmer.maybe_trim(start + 5.0)
-    assert trimmer.wait(30.0) and trimmer.trims == 1
-    assert not trimmer.maybe_trim(start + 9.0)  # the period still holds
-    assert trimmer.maybe_trim(start + 10.5)
-    assert trimmer.wait(30.0) and trimmer.trims == 2
-    assert callers == ["fsd-heap-trim", "fsd-heap-trim"]
-    trimmer.close()
-    assert not trimmer.maybe_trim(start + 100.0)  # closed: no more trims
-    assert trimmer.wait(1.0) and trimmer.trims == 2
-    assert trimmer._thread is not None and not trimmer._thread.is_alive()
-
-
-def test_background_close_without_a_trim_is_quiet():
-    trimmer = HeapTrimmer(1.0, background=True)
-    trimmer.close()  # no thread was started
-    assert trimmer._thread is None and not trimmer.maybe_trim(1e9)
