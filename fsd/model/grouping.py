@@ -28,13 +28,26 @@ def thin_by_voxel(idx: Tensor, sample: Tensor, voxel: Tensor, first: Tensor, cap
     sample the largest of VOXEL_CAP_STEPS whose survivors fit the cap (else 1). Points are ranked inside their
     voxel by a fixed hash of their index within the sample (first [S]: each sample's first point index), so a
     frame keeps the same points alone or in a batch. Returns the kept candidates, in their order."""
-    rank = rank_within(voxel, -spread_order(idx - first[sample]))  # [P] 0 = the voxel's smallest hash
+    # rank inside the voxel by hash: one sort of the unique int64 key (voxel, hash); voxel ids are < 2^31
+    order = torch.argsort(voxel * (1 << 32) + spread_order(idx - first[sample]))  # [P]
+    _, counts = torch.unique_consecutive(voxel[order], return_counts=True)  # [U] points per voxel
+    starts = torch.cumsum(counts, 0) - counts  # [U]
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(len(order), device=idx.device) - torch.repeat_interleave(starts, counts)  # [P]
+    voxel_sample = sample[order[starts]]  # [U]
     num_samples = len(first)
     k = torch.ones(num_samples, dtype=torch.long, device=idx.device)  # [S]
     for step in reversed(VOXEL_CAP_STEPS):  # ascending: the last k that fits wins
-        fits = torch.bincount(sample[rank < step], minlength=num_samples) <= cap  # [S]
-        k = torch.where(fits, step, k)
+        kept = torch.zeros(num_samples, dtype=torch.long, device=idx.device)
+        kept.index_add_(0, voxel_sample, counts.clamp(max=step))  # [S] survivors at k = step
+        k = torch.where(kept <= cap, step, k)
     return idx[rank < k[sample]]
+
+
+def first_index_per_sample(batch_idx: Tensor) -> Tensor:
+    """[S] the index of each sample's first point, for batch_idx [N] (S = max + 1)."""
+    first = torch.full((int(batch_idx.max()) + 1,), len(batch_idx), dtype=torch.long, device=batch_idx.device)
+    return first.scatter_reduce_(0, batch_idx, torch.arange(len(batch_idx), device=batch_idx.device), "amin")
 
 
 def foreground_mask(
@@ -44,11 +57,13 @@ def foreground_mask(
     cfg: GroupingConfig,
     step: int | None,
     point_voxel: Tensor | None = None,
+    sample_first: Tensor | None = None,
 ) -> Tensor:
     """Indices [P] int64 of the foreground points of one class, from sigmoid scores [N].
 
     At most `max_fg_per_class` per sample are kept: the highest-scoring ones, after a per-voxel thinning when
-    cfg.fg_cap is "voxel" (point_voxel [N]: each point's voxel id, required then).
+    cfg.fg_cap is "voxel" (point_voxel [N]: each point's voxel id, required then; sample_first [S]: each
+    sample's first point index, computed when not given).
     """
     if step is not None and step < cfg.warmup_steps:
         k = min(cfg.warmup_topk[cls], len(scores))
@@ -62,8 +77,7 @@ def foreground_mask(
     if len(idx) > cap and cfg.fg_cap == "voxel":
         if point_voxel is None:
             raise ValueError('fg_cap "voxel" needs the points\' voxel ids')
-        first = torch.full((int(batch_idx.max()) + 1,), len(batch_idx), dtype=torch.long, device=idx.device)
-        first.scatter_reduce_(0, batch_idx, torch.arange(len(batch_idx), device=idx.device), "amin")
+        first = sample_first if sample_first is not None else first_index_per_sample(batch_idx)
         idx = thin_by_voxel(idx, batch_idx[idx], point_voxel[idx], first, cap)
     if len(idx) > cap:
         # the `cap` highest scores of each sample: one top-k per sample over its own candidates (in index
@@ -120,8 +134,9 @@ def group_points(
     offsets = offsets.detach()
     idx_parts, comp_parts, cls_parts, voted_parts, score_parts = [], [], [], [], []
     comp_offset = 0
+    first = first_index_per_sample(batch_idx) if cfg.fg_cap == "voxel" and len(batch_idx) else None
     for c in range(scores.shape[1]):
-        fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step, point_voxel)  # [P_c]
+        fg = foreground_mask(scores[:, c], batch_idx, c, cfg, step, point_voxel, first)  # [P_c]
         if len(fg) == 0:
             continue
         voted = xyz[fg] + offsets[fg, c]  # [P_c, 3]
