@@ -17,13 +17,20 @@ OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batc
 OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v4/model.pt --stage2-direction --train-only correction.flip \
   --steps 2500 --lr 2e-3 --ckpt-every 500 --seed 3 --threads 2 --out runs/cpu_v4_flip
 
+# 1b'. The shipped detector: a fine-tune of the checkpoint shipped until 2026-12-15 (1 + 1b, grafted, with its
+#      validation-tuned inference settings; commit a5d23a5) with the encoder's flat groups cut per 8 x 8 windows,
+#      every weight trained jointly, the heading head included (docs/TRAINING.md).
+git show a5d23a5:fsd/weights/cpu.pt > runs/cpu_v4_shipped.pt
+OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_v4_shipped.pt --flat-block 8 --steps 4500 --lr 1e-3 --seed 7 \
+  --threads 1 --out runs/cpu_v5_fb8
+
 # 1c. The equal-budget dense counterpart (same steps and seed), committed as benchmarks/weights/dense_cpu.pt.
 OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2 --steps "$STEPS" --seed 0 \
   --threads 2 --out runs/dense_v4
 cp runs/dense_v4/model.pt benchmarks/weights/dense_cpu.pt
 
 # 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
-$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v4_flip/model.pt --frames 40 \
+$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v5_fb8/model.pt --frames 40 \
   --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.

@@ -1,9 +1,10 @@
 """How steady the detector's boxes are under small changes of the input (issue 17).
 
-For each real KITTI scan beside the repository (reader-configured canonical frame): the share of boxes
-(score >= --score) with a box within 0.2 m (3D centre) after (a) lifting the cloud by --lift metres and (b)
-replacing the reader's mounting by the estimate from the scan itself (fsd.data.calibrate), both compared in
-the sensor frame. Rows for each --flat-block value (encoder.flat_block at inference; 0 is the trained one).
+For each real scan beside the repository (KITTI, nuScenes, AV2; the reader's configured canonical frame): the
+share of boxes (score >= --score) with a box within 0.2 m (3D centre) after (a) lifting the cloud by --lift metres
+and (b) replacing the reader's mounting by the estimate from the scan itself (the readers' ground_z_offset="auto",
+fsd.data.calibrate), both compared in the sensor frame, and the box counts of (b). Rows for each --flat-block value
+(encoder.flat_block at inference; default: the checkpoint's).
     .venv/bin/python benchmarks/stability.py --flat-block 0,8
 """
 
@@ -20,13 +21,22 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fsd.data.calibrate import estimate_mount  # noqa: E402
 from fsd.data.readers import read_frame  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
 from fsd.model.sst import SparseWindowEncoder  # noqa: E402
-from fsd.structures import transform_points  # noqa: E402
 
-KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
+REAL = ROOT.parent / "shared" / "data" / "real"
+KITTI_DIR = REAL / "kitti" / "training" / "velodyne"
+NUS = REAL / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
+AV2_LIDAR = REAL / "av2" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede" / "sensors" / "lidar"
+
+
+def real_scans() -> list[tuple[str, Path]]:
+    """(name, path) of the real scans present: KITTI velodyne, the nuScenes LIDAR_TOP sweep, the AV2 sweeps."""
+    out = [(f"kitti/{p.stem}", p) for p in sorted(KITTI_DIR.glob("*.bin"))]
+    out += [("nuscenes", NUS)] if NUS.exists() else []
+    out += [(f"av2/{p.stem[-6:]}", p) for p in sorted(AV2_LIDAR.glob("*.feather"))]
+    return out
 
 
 def kept(a, b, score: float) -> tuple[int, int]:
@@ -43,42 +53,51 @@ def kept(a, b, score: float) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="cpu")
-    ap.add_argument("--flat-block", default="0", help="comma list of encoder.flat_block values")
+    ap.add_argument(
+        "--flat-block",
+        default=None,
+        help="comma list of encoder.flat_block values (default: the checkpoint's)",
+    )
     ap.add_argument("--lift", type=float, default=0.01)
     ap.add_argument("--score", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    scans = sorted(KITTI_DIR.glob("*.bin"))
+    scans = real_scans()
     if not scans:
-        print(f"no KITTI scans in {KITTI_DIR}")
+        print(f"no real scans in {REAL}")
         return 1
     det = load_detector(args.checkpoint)
     base = det.model.cfg
-    print(f"| flat_block | test | {' | '.join(p.stem for p in scans)} | all |")
+    blocks = (
+        [base.encoder.flat_block] if args.flat_block is None else [int(b) for b in args.flat_block.split(",")]
+    )
+    print(f"| flat_block | test | {' | '.join(name for name, _ in scans)} | all |")
     print("|---" * (len(scans) + 3) + "|")
-    for block in (int(b) for b in args.flat_block.split(",")):
+    for block in blocks:
         cfg = replace(base, encoder=replace(base.encoder, flat_block=block))
         det.model.cfg = cfg
         encoder = det.model.encoder
         assert isinstance(encoder, SparseWindowEncoder)  # the FSD model's, which reads its own EncoderConfig
         encoder.cfg = cfg.encoder
-        lift, mount = [], []
-        for path in scans:
+        lift, mount, counts = [], [], []
+        for _, path in scans:
             ref = read_frame(path)
+            auto = read_frame(path, ground_z_offset="auto")
             lifted = ref.points.copy()
             lifted[:, 2] += args.lift
-            raw = np.fromfile(path, "<f4").reshape(-1, 4)
-            est = estimate_mount(raw)
-            a, b, c = det.predict([ref.points, lifted, transform_points(raw, est.canonical_from_sensor)])
+            a, b, c = det.predict([ref.points, lifted, auto.points])
             lift.append(kept(a, b, args.score))
             a_s = a.transformed(ref.sensor_from_canonical)
-            c_s = c.transformed(np.linalg.inv(est.canonical_from_sensor))
+            c_s = c.transformed(auto.sensor_from_canonical)
             mount.append(kept(a_s, c_s, args.score))
+            counts.append((int((c.scores >= args.score).sum()), int((a.scores >= args.score).sum())))
         for name, rows in ((f"lift {args.lift * 100:g} cm", lift), ("estimated mount", mount)):
             cells = [f"{k}/{n}" for k, n in rows]
             k, n = sum(r[0] for r in rows), sum(r[1] for r in rows)
             print(f"| {block} | {name} | {' | '.join(cells)} | {k}/{n} = {k / max(n, 1):.0%} |")
+        cells = [f"{e} vs {c}" for e, c in counts]
+        print(f"| {block} | boxes: estimated vs configured | {' | '.join(cells)} | |")
     return 0
 
 
