@@ -188,7 +188,7 @@ def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD | DenseDet
 
 
 def load_detector(
-    path_or_preset: str = "cpu", device: str = "cpu", lanes: int | None = None, **overrides
+    path_or_preset: str = "cpu", device: str = "cpu", *, lanes: int | None = None, **overrides: Any
 ) -> Detector:
     """A ready, eval-mode Detector from a checkpoint path or a preset name (lanes: see Detector)."""
     model, preset, source = load_model(path_or_preset, device)

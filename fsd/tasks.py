@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 
 def run_train(args):
@@ -114,7 +115,8 @@ def run_eval(
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate, format_table
 
-    detector = load_detector(checkpoint, device, **({"variant": variant} if variant else {}))
+    overrides: dict[str, Any] = {"variant": variant} if variant else {}
+    detector = load_detector(checkpoint, device, **overrides)
     if precision is not None:
         set_precision(detector.model, precision)
     test_frames = eval_frames(data, frames)
