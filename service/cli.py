@@ -80,8 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--heap-trim-period-s",
         type=float,
-        help="check RSS at most once per this many seconds and return freed heap memory to the OS when it "
-        "grew more than 16 MiB above its working level (default 1; 0: off)",
+        help="return freed heap memory to the OS at most once per this many seconds (default 1; 0: off)",
     )
     run.add_argument(
         "--sharding",

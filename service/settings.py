@@ -218,9 +218,8 @@ class WorkerSettings(ZenohSettings):
     heap_trim_period_s: float = Field(
         1.0,
         ge=0.0,
-        description="Check RSS at most once per this many seconds between batches and return freed heap memory "
-        "to the OS (glibc malloc_trim) when RSS has grown more than 16 MiB above its working level, so RSS "
-        "follows live memory; 0 turns it off, s.",
+        description="Return freed heap memory to the OS (glibc malloc_trim) at most once per this many seconds, "
+        "between batches, so RSS follows live memory; 0 turns it off, s.",
     )
     sharding: Literal["dynamic", "static"] = Field(
         "dynamic",
