@@ -29,9 +29,15 @@ OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2
   --threads 2 --out runs/dense_v4
 cp runs/dense_v4/model.pt benchmarks/weights/dense_cpu.pt
 
-# 2. Inference-time settings chosen on the validation split, written into the shipped checkpoint.
+# 2. Inference-time settings. The fine-tune keeps the thresholds, links and caps chosen on validation for the
+#    checkpoint it started from; the shipped one adds the per-voxel foreground cap. The tuning run below (its
+#    candidates in docs/metrics/fsd_tuning.json) prefers 0.6x thresholds, 1.5x longer links and the product score
+#    (+0.9 mean AP on validation) but those double the false positives on the real frames (docs/TRAINING.md), so
+#    its --write is not used.
 $BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v5_fb8/model.pt --frames 40 \
-  --write fsd/weights/cpu.pt --json docs/metrics/fsd_tuning.json
+  --json docs/metrics/fsd_tuning.json
+$BIN/python -c "import torch; c = torch.load('runs/cpu_v5_fb8/model.pt', weights_only=False); \
+c['config']['grouping']['fg_cap'] = 'voxel'; torch.save(c, 'fsd/weights/cpu.pt')"
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json
@@ -42,11 +48,7 @@ $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test -
   --json docs/metrics/fsd_sim_test_fp32.json
 $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
 $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/real_frames.json
-$BIN/python benchmarks/stability.py --flat-block 0,8
-$BIN/python -c "import torch; c = torch.load('fsd/weights/cpu.pt', weights_only=False); \
-c['config']['encoder']['flat_block'] = 8; torch.save(c, 'runs/cpu_flat_block8.pt')"  # flat_block8: inference only
-$BIN/fsd eval --checkpoint runs/cpu_flat_block8.pt --data sim:test --frames 200 \
-  --json docs/metrics/fsd_sim_test_flat_block8.json  # flat_block8
+$BIN/python benchmarks/stability.py
 $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
 
 # 4. Latency (whole model and per stage), trained weights and worst case at the caps, and the paper preset.

@@ -40,27 +40,12 @@ def nearest(det, box, label) -> float:
     return float(np.linalg.norm(det.boxes[keep, :2] - box[:2], axis=1).min()) if keep.any() else np.inf
 
 
-@pytest.mark.parametrize(
-    "i",
-    [
-        pytest.param(
-            0,
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="with the 2026-12-15 weights, a pedestrian 8.7 m away that the configured 000000 cloud finds is "
-                "4.1 m from the nearest pedestrian box of the estimated cloud (issue 17 stays open on this)",
-            ),
-        ),
-        1,
-        2,
-        3,
-    ],
-)
+@pytest.mark.parametrize("i", [0, 1, 2, 3])
 def test_kitti_counts_and_labelled_objects(detector, real_dir, i):
     """Counts within 10%; every labelled object the configured cloud finds (same class, 1.5 m), the estimate does.
 
-    Measured (all / score >= 0.3): 000000 93 vs 96 / 34 vs 37; 000001 99 vs 99 / 32 vs 33; 000002 76 vs 82 /
-    27 vs 25; 000003 93 vs 96 / 36 vs 32.
+    Measured with the 2026-12-15 fine-tune (all / score >= 0.3): 000000 93 vs 95 / 14 vs 15; 000001 94 vs 91 /
+    18 vs 16; 000002 95 vs 93 / 19 vs 21; 000003 95 vs 92 / 22 vs 26.
     """
     ref, est, a, b = kitti_pair(detector, real_dir, i)
     assert est.ok
@@ -74,8 +59,9 @@ def test_kitti_counts_and_labelled_objects(detector, real_dir, i):
 @pytest.mark.xfail(
     strict=False,
     reason="the shipped detector is not stable to small shifts: lifting the configured KITTI 000001 cloud by "
-    "1 cm alone leaves 7 of 32 (score >= 0.3) boxes within 0.2 m of their match; the estimate (1.749 m, "
-    "roll 0.16, pitch 0.70 deg) leaves 5 of 32. Issue 17's 'same boxes within 0.2 m' needs a steadier model.",
+    "1 cm alone leaves 8 of 18 (score >= 0.3) boxes within 0.2 m of their match; the estimate (1.749 m, "
+    "roll 0.16, pitch 0.70 deg) leaves 3 of 18; over the 7 real scans 77% and 23% (benchmarks/stability.py, "
+    "2026-12-15 fine-tune). Issue 17's 'same boxes within 0.2 m' needs a steadier model.",
 )
 def test_kitti_same_boxes_within_20cm(detector, real_dir):
     _, _, a, b = kitti_pair(detector, real_dir, 1)
