@@ -38,6 +38,8 @@ $BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v5_fb8/model.pt -
   --json docs/metrics/fsd_tuning.json
 $BIN/python -c "import torch; c = torch.load('runs/cpu_v5_fb8/model.pt', weights_only=False); \
 c['config']['grouping']['fg_cap'] = 'voxel'; torch.save(c, 'fsd/weights/cpu.pt')"
+$BIN/python benchmarks/tune_flip_bias.py --checkpoint fsd/weights/cpu.pt --frames 40 --write fsd/weights/cpu.pt \
+  --json docs/metrics/fsd_flip_bias.json
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json

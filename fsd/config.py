@@ -138,6 +138,9 @@ class TestConfig:
     # "auto" uses it where the device runs bf16 matmuls natively (AMX / AVX512-BF16 CPUs, bf16 GPUs), else
     # float32; coordinates, SIR, boxes and scores stay float32. Training ignores it.
     precision: Precision = "fp32"
+    # per class, subtracted from group correction's "reversed" logit before it flips a box's heading (empty: 0 for
+    # every class); chosen on validation (benchmarks/tune_inference.py --flip-bias)
+    flip_bias: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,8 @@ class FSDConfig:
             "grouping.warmup_topk": self.grouping.warmup_topk,
             "correction.pos_iou": self.correction.pos_iou,
         }
+        if self.test.flip_bias:  # empty: no bias
+            per_class["test.flip_bias"] = self.test.flip_bias
         for name, values in per_class.items():
             if len(values) != k:
                 raise ValueError(f"{name} has {len(values)} entries for {k} classes {self.class_names}")

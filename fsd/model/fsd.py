@@ -273,10 +273,13 @@ class FSD(nn.Module):
             pts.points[:, :3], self._raw_channels(pts), corr_feats, pts.batch_idx, rois.boxes, rois.batch
         )
         res, iou_logits = res.float(), iou_logits.float()  # fp32 boxes and scores under bf16 autocast
-        refined = decode_residual(res, rois.boxes)  # [R, 7]
         losses = {}
         if targets is not None:
             losses = correction_losses(cfg, res, iou_logits, nonempty, rois, targets)
+        if cfg.test.flip_bias and res.shape[1] >= 8:
+            bias = torch.tensor(cfg.test.flip_bias, dtype=res.dtype, device=res.device)[rois.labels]  # [R]
+            res = torch.cat([res[:, :7], (res[:, 7] - bias)[:, None]], dim=1)
+        refined = decode_residual(res, rois.boxes)  # [R, 7]
         iou_scores = iou_logits.sigmoid()
         if cfg.test.final_score == "iou":
             final_scores = iou_scores

@@ -130,3 +130,32 @@ def test_empty_batch_member_leaves_the_others_unchanged(small_frames):
         torch.testing.assert_close(s1, s0, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(b1, b0, atol=1e-3, rtol=1e-4)
         assert torch.equal(l1, l0)
+
+
+def test_flip_bias_turns_only_the_headings_of_its_class(small_frames):
+    """TestConfig.flip_bias: a large bias for one class never reverses its boxes, a large negative one always does;
+    boxes, scores, labels and the other classes' headings stay as they are."""
+    import math
+    from dataclasses import replace
+
+    base = permissive(TINY)
+    base = replace(base, correction=replace(base.correction, direction=True))
+    torch.manual_seed(2)
+    model = FSD(base).eval()
+    batch, _ = batch_of(small_frames[:2], base)
+    k = base.num_classes
+    outs = {}
+    with torch.no_grad():
+        for name, b in (("never", 100.0), ("always", -100.0)):
+            model.cfg = replace(base, test=replace(base.test, flip_bias=(b,) + (0.0,) * (k - 1)))
+            outs[name] = model(batch)
+    a, b = outs["never"], outs["always"]
+    assert torch.equal(a.labels, b.labels) and torch.equal(a.scores, b.scores)
+    torch.testing.assert_close(a.boxes[:, :6], b.boxes[:, :6])
+    turn = torch.remainder(b.boxes[:, 6] - a.boxes[:, 6] + math.pi / 2, 2 * math.pi) - math.pi / 2  # [D]
+    cls0 = a.labels == 0
+    assert int(cls0.sum()) > 0 and int((~cls0).sum()) > 0
+    torch.testing.assert_close(turn[cls0], torch.full_like(turn[cls0], math.pi), atol=1e-4, rtol=0)
+    torch.testing.assert_close(turn[~cls0], torch.zeros_like(turn[~cls0]), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="flip_bias"):
+        replace(base, test=replace(base.test, flip_bias=(0.5,)))
