@@ -46,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="cut the encoder's flat attention groups per block of N x N windows (0: per sample); "
         "overrides the preset's or the --init checkpoint's value",
     )
+    tr.add_argument(
+        "--tilt-deg",
+        type=float,
+        default=0.0,
+        help="augmentation: roll and pitch of each training cloud, N(0, this) degrees (default 0: off)",
+    )
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -49,9 +50,16 @@ def run_train(args):
         init=getattr(args, "init", None),
         step_offset=step_offset,
         train_only=getattr(args, "train_only", None),
-        extra={"preset": args.preset, "variant": args.variant or cfg.variant},
+        extra={
+            "preset": args.preset,
+            "variant": args.variant or cfg.variant,
+            "tilt_deg": getattr(args, "tilt_deg", 0.0),
+        },
     )
-    source = SimTrainSource(args.num_frames, augment=tcfg.augment)
+    tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
+    if tilt_deg < 0:
+        raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
+    source = SimTrainSource(args.num_frames, augment=tcfg.augment, tilt_std=math.radians(tilt_deg))
     return train(
         cfg,
         source,

@@ -172,3 +172,31 @@ def test_augment_is_deterministic_and_keeps_counts(frames):
     off = augment(frames[0], np.random.default_rng(5), AugmentConfig.disabled(), db)
     np.testing.assert_array_equal(off.points, frames[0].points)
     np.testing.assert_array_equal(off.boxes, frames[0].boxes)
+
+
+def test_tilt_rolls_and_pitches_the_cloud_and_recounts(frames):
+    from fsd.data.augment import random_tilt, tilt
+
+    f = frames[0]
+    t = tilt(f, np.radians(1.0), np.radians(-0.5))
+    # a rotation: lengths from the origin are kept, points 40 m out along x move by about 0.35 m in height
+    np.testing.assert_allclose(
+        np.linalg.norm(t.points[:, :3], axis=1), np.linalg.norm(f.points[:, :3], axis=1), rtol=1e-5, atol=1e-4
+    )
+    far = np.abs(f.points[:, 0]) > 30
+    dz = t.points[far, 2] - f.points[far, 2]
+    np.testing.assert_allclose(
+        dz, f.points[far, 0] * np.sin(np.radians(0.5)) + f.points[far, 1] * np.sin(np.radians(1.0)), atol=0.02
+    )
+    assert np.array_equal(t.boxes[:, 3:], f.boxes[:, 3:])  # size and yaw kept
+    assert np.array_equal(t.num_points, counts_oracle(t.points, t.boxes))  # recounted
+    assert np.array_equal(t.labels, f.labels) and np.array_equal(t.points[:, 3:], f.points[:, 3:])
+    # augment() applies it only when tilt_std > 0, deterministically per generator
+    off = augment(f, np.random.default_rng(3), replace(AugmentConfig.disabled()))
+    assert np.array_equal(off.points, f.points)
+    cfg = replace(AugmentConfig.disabled(), tilt_std=np.radians(1.0))
+    on = augment(f, np.random.default_rng(3), cfg)
+    assert not np.array_equal(on.points, f.points)
+    assert np.array_equal(on.points, augment(f, np.random.default_rng(3), cfg).points)
+    assert np.array_equal(on.num_points, counts_oracle(on.points, on.boxes))
+    assert not np.array_equal(random_tilt(f, np.random.default_rng(4), np.radians(1.0)).points, on.points)

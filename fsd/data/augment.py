@@ -2,7 +2,9 @@
 
 Steps, in the official order: ground-truth sampling (paste objects from a database of other frames), BEV
 flips (about the x and the y axis, p = 0.5 each), then a global rotation about z, uniform scale and
-Gaussian translation. Everything is numpy and deterministic given the ``np.random.Generator``; frames are
+Gaussian translation; optionally (``tilt_std`` > 0, off by default) a small roll and pitch of the whole cloud about
+the origin, so a detector meets the ground slightly off level, as it does under a mounting estimate off by a
+degree (boxes keep their yaw-only orientation; ``num_points`` is recounted). Everything is numpy and deterministic given the ``np.random.Generator``; frames are
 never modified in place. Transforms preserve which points lie in which box, so ``num_points`` is kept by
 the rigid steps and recounted after pasting.
 """
@@ -193,6 +195,8 @@ class AugmentConfig:
     rot_range: tuple[float, float] = (-np.pi / 4, np.pi / 4)
     scale_range: tuple[float, float] = (0.95, 1.05)
     trans_std: tuple[float, float, float] = (0.0, 0.0, 0.2)
+    # Roll and pitch, each N(0, tilt_std) rad clipped at 3 std, of the whole cloud (0: off; not in the official recipe).
+    tilt_std: float = 0.0
 
     @staticmethod
     def disabled() -> AugmentConfig:
@@ -206,13 +210,37 @@ class AugmentConfig:
         )
 
 
+def tilt(frame: Frame, roll: float, pitch: float) -> Frame:
+    """Roll (about x) then pitch (about y) the points and box centres about the origin, rad; boxes keep their size
+    and yaw (gravity-aligned boxes of a slightly tilted scene); num_points is recounted."""
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    rot = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]
+    )
+    pts = frame.points.copy()
+    pts[:, :3] = (frame.points[:, :3].astype(np.float64) @ rot.T).astype(np.float32)
+    boxes = frame.boxes.astype(np.float64)
+    boxes[:, :3] = boxes[:, :3] @ rot.T
+    out = replace(frame, points=pts, boxes=boxes.astype(np.float32))
+    return replace(out, num_points=_recount(out))
+
+
+def random_tilt(frame: Frame, rng: np.random.Generator, std: float) -> Frame:
+    """tilt() by roll and pitch drawn from N(0, std) rad, clipped at 3 std."""
+    roll, pitch = np.clip(rng.normal(0.0, std, 2), -3 * std, 3 * std)
+    return tilt(frame, float(roll), float(pitch))
+
+
 def augment(
     frame: Frame, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig(), db: GTDatabase | None = None
 ) -> Frame:
-    """The full training augmentation: GT sampling (when a database is given), flips, rot/scale/trans."""
+    """The full training augmentation: GT sampling (when a database is given), flips, rot/scale/trans, tilt."""
     if frame.num_points is None:
         frame = replace(frame, num_points=_recount(frame))
     if cfg.gt_sample and db is not None:
         frame = gt_sample(frame, db, rng, dict(cfg.sample_counts))
     frame = random_flip(frame, rng, cfg.flip_prob)
-    return global_rot_scale_trans(frame, rng, cfg.rot_range, cfg.scale_range, cfg.trans_std)
+    frame = global_rot_scale_trans(frame, rng, cfg.rot_range, cfg.scale_range, cfg.trans_std)
+    if cfg.tilt_std > 0:
+        frame = random_tilt(frame, rng, cfg.tilt_std)
+    return frame

@@ -13,16 +13,19 @@ from fsd.structures import Frame
 class SimTrainSource:
     """frame_source(index, rng) for the trainer: simulated train frames, cached, then augmented.
 
-    The ground-truth database for copy-paste sampling is built from the first `db_frames` frames.
+    The ground-truth database for copy-paste sampling is built from the first `db_frames` frames; tilt_std (rad)
+    turns on the roll/pitch augmentation (fsd.data.augment.tilt).
     """
 
-    def __init__(self, num_frames: int, sim_cfg=None, augment: bool = True, db_frames: int = 200) -> None:
+    def __init__(
+        self, num_frames: int, sim_cfg=None, augment: bool = True, db_frames: int = 200, tilt_std: float = 0.0
+    ) -> None:
         from fsd.data.augment import AugmentConfig, GTDatabase
         from fsd.sim import SimConfig, SimDataset
 
         self.dataset = SimDataset("train", num_frames, sim_cfg or SimConfig.training())
         self.cache: dict[int, Frame] = {}
-        self.augment_cfg = AugmentConfig() if augment else None
+        self.augment_cfg = AugmentConfig(tilt_std=tilt_std) if augment else None
         self.db = None
         if augment:
             self.db = GTDatabase.build(self.frame(i) for i in range(min(db_frames, num_frames)))
