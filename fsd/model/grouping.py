@@ -16,7 +16,7 @@ from fsd.config import GroupingConfig
 from fsd.model.types import Groups
 from fsd.ops.boxes import spread_order
 from fsd.ops.ccl import connected_components
-from fsd.ops.runs import pack_keys, rank_within
+from fsd.ops.runs import first_index_per_sample, pack_keys, rank_within
 from fsd.ops.segment import segment_count, segment_mean, unique_ids
 
 #: Points per voxel the "voxel" foreground cap tries, largest first.
@@ -42,12 +42,6 @@ def thin_by_voxel(idx: Tensor, sample: Tensor, voxel: Tensor, first: Tensor, cap
         kept.index_add_(0, voxel_sample, counts.clamp(max=step))  # [S] survivors at k = step
         k = torch.where(kept <= cap, step, k)
     return idx[rank < k[sample]]
-
-
-def first_index_per_sample(batch_idx: Tensor) -> Tensor:
-    """[S] the index of each sample's first point, for batch_idx [N] (S = max + 1)."""
-    first = torch.full((int(batch_idx.max()) + 1,), len(batch_idx), dtype=torch.long, device=batch_idx.device)
-    return first.scatter_reduce_(0, batch_idx, torch.arange(len(batch_idx), device=batch_idx.device), "amin")
 
 
 def foreground_mask(

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fsd.ops.runs import expand_ranges
+from fsd.ops.runs import expand_ranges, first_index_per_sample
 
 #: Boxes per chunk in the dense points-in-boxes mask.
 MASK_BOX_CHUNK = 64
@@ -187,8 +187,7 @@ def points_in_boxes_pairs(
     if cap is not None:
         # a box keeps the cap points of smallest hash (of the index within the point's own sample, so a frame
         # keeps the same points in any batch); hashed once per point, in sorted order
-        first = torch.full((int(point_batch.max()) + 1,), num_points, dtype=torch.int64, device=device)
-        first.scatter_reduce_(0, point_batch, torch.arange(num_points, device=device), "amin")
+        first = first_index_per_sample(point_batch)
         sorted_hash = spread_order(order - first.index_select(0, point_batch.index_select(0, order)))  # [N']
 
     def members(counts: Tensor, bound: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:

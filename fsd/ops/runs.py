@@ -36,6 +36,12 @@ def pack_keys(fields: Sequence[tuple[Tensor, int]], check: bool = True) -> Tenso
     return key
 
 
+def first_index_per_sample(batch_idx: Tensor) -> Tensor:
+    """[S] the index of each sample's first point, for batch_idx [N] (S = max + 1; a sample without points: N)."""
+    first = torch.full((int(batch_idx.max()) + 1,), len(batch_idx), dtype=torch.long, device=batch_idx.device)
+    return first.scatter_reduce_(0, batch_idx, torch.arange(len(batch_idx), device=batch_idx.device), "amin")
+
+
 def rank_in_runs(sorted_keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """For non-decreasing keys [N]: run id [N], rank inside the run [N] (0-based), run lengths [R]."""
     _, run_id, counts = torch.unique_consecutive(sorted_keys, return_inverse=True, return_counts=True)

@@ -318,17 +318,18 @@ def test_capped_pairs_are_each_box_smallest_hashes(cap):
     bb = torch.zeros(30, dtype=torch.int64)
     ep, eb = _dense_pairs(points, pb, boxes, bb)
     assert int(torch.bincount(eb).max()) > 10 * cap or cap == 400
-    key = spread_order(ep)
-    want = torch.zeros(len(ep), dtype=torch.bool)
-    for b in torch.unique(eb):
-        rows = (eb == b).nonzero().flatten()
-        want[rows[torch.argsort(key[rows])[:cap]]] = True
+    wp, wb = _capped_oracle(ep, eb, cap)
     p, b = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=cap)
-    assert torch.equal(p, ep[want]) and torch.equal(b, eb[want])
+    assert torch.equal(p, wp) and torch.equal(b, wb)
 
 
-def _capped_oracle(ep, eb, cap):
-    key = spread_order(ep)
+def _capped_oracle(ep, eb, cap, pb=None):
+    """Each box's cap pairs of smallest hash of the point's index within its sample (pb: the points' samples)."""
+    local = ep
+    if pb is not None:
+        first = torch.tensor([int((pb == s).nonzero()[0]) for s in range(int(pb.max()) + 1)])
+        local = ep - first[pb[ep]]
+    key = spread_order(local)
     want = torch.zeros(len(ep), dtype=torch.bool)
     for b in torch.unique(eb):
         rows = (eb == b).nonzero().flatten()
@@ -382,7 +383,5 @@ def test_pairs_fall_back_to_int64_keys(monkeypatch):
     assert len(ep) > 50
     assert torch.equal(p, ep) and torch.equal(b, eb)
     p7, b7 = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=7)
-    first = torch.tensor([int((pb == s).nonzero()[0]) for s in range(3)])
-    key = spread_order(ep - first[pb[ep]])
-    keep = [i for i in range(len(eb)) if int(((eb == eb[i]) & (key < key[i])).sum()) < 7]
-    assert torch.equal(p7, ep[keep]) and torch.equal(b7, eb[keep])
+    wp, wb = _capped_oracle(ep, eb, 7, pb)
+    assert torch.equal(p7, wp) and torch.equal(b7, wb)
