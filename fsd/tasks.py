@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -54,12 +55,21 @@ def run_train(args):
             "preset": args.preset,
             "variant": args.variant or cfg.variant,
             "tilt_deg": getattr(args, "tilt_deg", 0.0),
+            "street_clutter": getattr(args, "street_clutter", 0.0),
         },
     )
     tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
-    source = SimTrainSource(args.num_frames, augment=tcfg.augment, tilt_std=math.radians(tilt_deg))
+    clutter = getattr(args, "street_clutter", 0.0) or 0.0
+    if clutter < 0:
+        raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
+    from fsd.sim import SimConfig
+
+    sim_cfg = replace(SimConfig.training(), street_clutter=clutter)
+    source = SimTrainSource(
+        args.num_frames, sim_cfg=sim_cfg, augment=tcfg.augment, tilt_std=math.radians(tilt_deg)
+    )
     return train(
         cfg,
         source,
@@ -74,8 +84,6 @@ def run_train(args):
 
 def train_overrides(cfg, stage2_direction: bool = False, flat_block: int | None = None):
     """The architecture `fsd train` builds: cfg with --stage2-direction and --flat-block applied."""
-    from dataclasses import replace
-
     if stage2_direction:
         cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
     if flat_block is not None:
@@ -95,7 +103,6 @@ def predict_frames(detector, frames, batch_size: int = 4):
 
 def set_precision(model, precision: str) -> None:
     """Override a loaded FSD model's inference precision (fp32, bf16, auto); the dense model has none."""
-    from dataclasses import replace
     from typing import cast
 
     from fsd.config import Precision

@@ -349,6 +349,83 @@ def _place_open_side(lay: _Layout, side: float) -> None:
         lay.place_road(model, rng.uniform(-r, r), v, 0.0, -1, 0.2)
 
 
+def _porous(rng: np.random.Generator, ln: float, w: float, h: float, round_: bool) -> objects.Model:
+    """Vegetation that rays partly pass through: many small spheres scattered in a box or an ellipsoid.
+
+    Real hedges and shrubs return a cloud of points spread through their volume, not one surface, which is
+    the look of a sparse car at range; the base world's bushes are a few solid spheres.
+    """
+    leaf = rng.uniform(0.2, 0.7)
+    n = int(np.clip(ln * h * rng.uniform(6.0, 14.0), 8, 160))
+    parts: list = []
+    while len(parts) < n:
+        r = rng.uniform(0.06, 0.2)
+        q = rng.uniform(-1.0, 1.0, 3)
+        if round_ and float(q @ q) > 1.0:
+            continue
+        px, py = q[0] * max(ln / 2 - r, 0.0), q[1] * max(w / 2 - r, 0.0)
+        pz = h / 2 + q[2] * max(h / 2 - r, 0.0)
+        parts.append(("sph", px, py, pz, r, leaf))
+    return (ln, w, h), parts
+
+
+def _solid(rng: np.random.Generator, ln: float, w: float, h: float) -> objects.Model:
+    """A plain box (low wall, planter, cabinet, container) with its own reflectivity."""
+    return (ln, w, h), [objects._box(-ln / 2, ln / 2, -w / 2, w / 2, 0.0, h, rng.uniform(0.05, 0.6))]
+
+
+def _clutter_item(rng: np.random.Generator) -> tuple[objects.Model, float]:
+    """One street-side item and its yaw relative to the road (most are aligned with it)."""
+    kind = rng.uniform()
+    if kind < 0.3:  # hedge
+        return _porous(rng, rng.uniform(2.0, 10.0), rng.uniform(0.6, 1.5), rng.uniform(0.8, 2.0), False), 0.0
+    if kind < 0.45:  # shrub or small tree crown near the ground
+        d = rng.uniform(1.0, 4.0)
+        return _porous(rng, d, d * rng.uniform(0.6, 1.0), rng.uniform(0.8, 2.5), True), rng.uniform(
+            -np.pi, np.pi
+        )
+    if kind < 0.65:  # low wall
+        return _solid(rng, rng.uniform(2.0, 8.0), rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.3)), 0.0
+    if kind < 0.85:  # planter, cabinet, kiosk
+        return _solid(rng, rng.uniform(0.8, 3.5), rng.uniform(0.5, 1.5), rng.uniform(0.6, 2.2)), 0.0
+    # a pair of pillars (an arcade or a gate)
+    gap, side, h = rng.uniform(2.5, 5.0), rng.uniform(0.3, 0.7), rng.uniform(2.5, 4.5)
+    refl = rng.uniform(0.1, 0.6)
+    ln = gap + 2 * side
+    pillars = [
+        objects._box(-ln / 2, -ln / 2 + side, -side / 2, side / 2, 0.0, h, refl),
+        objects._box(ln / 2 - side, ln / 2, -side / 2, side / 2, 0.0, h, refl),
+    ]
+    return ((ln, side, h), pillars), 0.0
+
+
+def _place_street_clutter(lay: _Layout, amount: float) -> None:
+    """SimConfig.street_clutter: items along both road edges (in front of facades, in gaps, on open sides)
+    and vegetation blobs and containers scattered off the road. Drawn after everything else, so the base
+    world is unchanged; every item is an unlabelled hard negative."""
+    rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
+    edge = road.half_width + road.sidewalk
+    for side in (-1.0, 1.0):
+        u = -r + rng.uniform(0.0, 10.0)
+        while u < r:
+            model, rel_yaw = _clutter_item(rng)
+            for _ in range(3):  # in front of a facade, in a gap, or at the back of the sidewalk
+                v = road.v_c + side * (edge + rng.uniform(-1.0, 3.0) + model[0][1] / 2)
+                if lay.place_road(model, u, v, rel_yaw, -1, 0.1):
+                    break
+            u += rng.uniform(3.0, 12.0) / amount
+    for _ in range(int(r * rng.uniform(0.1, 0.3) * amount)):
+        if rng.uniform() < 0.6:
+            d = rng.uniform(1.0, 5.0)
+            model = _porous(rng, d, d * rng.uniform(0.5, 1.0), rng.uniform(0.8, 3.0), True)
+        else:
+            model = _solid(rng, rng.uniform(2.0, 6.0), rng.uniform(1.5, 2.5), rng.uniform(1.2, 2.6))
+        for _ in range(3):
+            v = road.v_c + rng.choice([-1.0, 1.0]) * rng.uniform(edge + 3.0, r)
+            if lay.place_road(model, rng.uniform(-r, r), v, rng.uniform(-np.pi, np.pi), -1, 0.2):
+                break
+
+
 def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
     """Lay out one world under the generator: road, buildings, objects, then clutter."""
     ground = HeightField.sample(rng, cfg)
@@ -452,6 +529,8 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
             lay.place_road(bin_, rng.uniform(-r, r), road.v_c + side * (hw + sw - 0.5), 0.0, -1, 0.1)
     for side in open_sides:
         _place_open_side(lay, side)
+    if cfg.street_clutter > 0:
+        _place_street_clutter(lay, cfg.street_clutter)
 
     return Scene(
         prims=lay.builder.build(),

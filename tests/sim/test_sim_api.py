@@ -124,3 +124,37 @@ def test_training_preset_is_small():
         assert 10_000 <= len(f.points) <= 45_000
         assert np.hypot(f.boxes[:, 0], f.boxes[:, 1]).max() <= cfg.scene_range_m
         assert (f.num_points >= 5).sum() >= 5
+
+
+def _num_prims(scene) -> int:
+    p = scene.prims
+    return len(p.box_owner) + len(p.cyl_owner) + len(p.sph_owner)
+
+
+def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world_alone():
+    base = simulate(5, SMALL)
+    assert SMALL.street_clutter == 0.0
+    again = simulate(5, replace(SMALL, street_clutter=0.0))
+    assert base.frame.points.tobytes() == again.frame.points.tobytes()
+    cluttered = simulate(5, replace(SMALL, street_clutter=1.0))
+    # Drawn after everything else: the same labelled objects, more unlabelled primitives and footprints.
+    np.testing.assert_array_equal(cluttered.frame.boxes, base.frame.boxes)
+    np.testing.assert_array_equal(cluttered.frame.labels, base.frame.labels)
+    extra = _num_prims(cluttered.scene) - _num_prims(base.scene)
+    assert extra >= 100  # porous vegetation is many small spheres
+    assert len(cluttered.scene.footprints) >= len(base.scene.footprints) + 10
+    for kind in ("box_owner", "cyl_owner", "sph_owner"):
+        before, after = getattr(base.scene.prims, kind), getattr(cluttered.scene.prims, kind)
+        np.testing.assert_array_equal(after[: len(before)], before)
+        assert (after[len(before) :] == -1).all(), kind
+    # No clutter footprint overlaps another (labelled objects included).
+    polys = [Polygon(c) for c in rect_corners(cluttered.scene.footprints)]
+    for i in range(len(base.scene.footprints), len(polys)):
+        for j in range(i):
+            assert not polys[i].intersects(polys[j]) or polys[i].intersection(polys[j]).area < 1e-9, (i, j)
+    # More of the cloud now comes from clutter above the ground.
+    assert len(cluttered.frame.points) != len(base.frame.points)
+    with pytest.raises(SystemExit, match="street-clutter"):
+        from fsd.cli import main
+
+        main(["train", "--street-clutter", "-1", "--steps", "1", "--out", "/nonexistent/never"])
