@@ -4,8 +4,10 @@ For each real scan beside the repository (KITTI, nuScenes, AV2; the reader's con
 share of boxes (score >= --score) with a box within 0.2 m (3D centre) after (a) lifting the cloud by --lift metres
 and (b) replacing the reader's mounting by the estimate from the scan itself (the readers' ground_z_offset="auto",
 fsd.data.calibrate), both compared in the sensor frame, and the box counts of (b). Rows for each --flat-block value
-(encoder.flat_block at inference; default: the checkpoint's).
-    .venv/bin/python benchmarks/stability.py --flat-block 0,8
+(encoder.flat_block at inference; default: the checkpoint's). With --rigid, also (c) the configured cloud moved
+by --shift metres along x and (d) turned by --yaw degrees about z, boxes moved back: rigid motions far smaller than
+the voxel, which a detector should follow box for box; they show how much of (b) is the detector, not the estimate.
+    .venv/bin/python benchmarks/stability.py --flat-block 0,8 [--rigid]
 """
 
 from __future__ import annotations
@@ -50,6 +52,22 @@ def kept(a, b, score: float) -> tuple[int, int]:
     return int((dist <= 0.2).sum()), len(boxes_a)
 
 
+def rigid(shift_x: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
+    """A 4 x 4 rigid transform: a turn of yaw_deg about z, then a move of shift_x along x."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[0, 3] = shift_x
+    return m
+
+
+def moved(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """points [N, F] with xyz moved by a 4 x 4 rigid transform (other channels kept)."""
+    out = points.copy()
+    out[:, :3] = points[:, :3] @ transform[:3, :3].T.astype(np.float32) + transform[:3, 3].astype(np.float32)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="cpu")
@@ -61,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lift", type=float, default=0.01)
     ap.add_argument("--score", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rigid", action="store_true", help="add the rigid-motion rows (c) and (d)")
+    ap.add_argument("--shift", type=float, default=0.2)
+    ap.add_argument("--yaw", type=float, default=0.5)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     scans = real_scans()
@@ -80,19 +101,28 @@ def main(argv: list[str] | None = None) -> int:
         encoder = det.model.encoder
         assert isinstance(encoder, SparseWindowEncoder)  # the FSD model's, which reads its own EncoderConfig
         encoder.cfg = cfg.encoder
+        motions = {
+            f"shift {args.shift * 100:g} cm": rigid(shift_x=args.shift),
+            f"yaw {args.yaw:g} deg": rigid(yaw_deg=args.yaw),
+        }
         lift, mount, counts = [], [], []
+        rigid_rows: dict[str, list[tuple[int, int]]] = {name: [] for name in motions} if args.rigid else {}
         for _, path in scans:
             ref = read_frame(path)
             auto = read_frame(path, ground_z_offset="auto")
             lifted = ref.points.copy()
             lifted[:, 2] += args.lift
-            a, b, c = det.predict([ref.points, lifted, auto.points])
+            extra = [moved(ref.points, motions[name]) for name in rigid_rows]
+            a, b, c, *rest = det.predict([ref.points, lifted, auto.points, *extra])
             lift.append(kept(a, b, args.score))
             a_s = a.transformed(ref.sensor_from_canonical)
             c_s = c.transformed(auto.sensor_from_canonical)
             mount.append(kept(a_s, c_s, args.score))
             counts.append((int((c.scores >= args.score).sum()), int((a.scores >= args.score).sum())))
-        for name, rows in ((f"lift {args.lift * 100:g} cm", lift), ("estimated mount", mount)):
+            for name, d in zip(rigid_rows, rest, strict=True):
+                rigid_rows[name].append(kept(a, d.transformed(np.linalg.inv(motions[name])), args.score))
+        table = [(f"lift {args.lift * 100:g} cm", lift), ("estimated mount", mount), *rigid_rows.items()]
+        for name, rows in table:
             cells = [f"{k}/{n}" for k, n in rows]
             k, n = sum(r[0] for r in rows), sum(r[1] for r in rows)
             print(f"| {block} | {name} | {' | '.join(cells)} | {k}/{n} = {k / max(n, 1):.0%} |")
