@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="simulator: amount of extra street clutter in the training world (hedges, vegetation blobs, low "
-        "walls, cabinets, pillars, containers; SimConfig.street_clutter; default 0: off, 1: the trained amount)",
+        "walls, bins, cabinets, pillars; SimConfig.street_clutter; default 0: off, 1: the trained amount)",
     )
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")

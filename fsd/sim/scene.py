@@ -370,7 +370,7 @@ def _porous(rng: np.random.Generator, ln: float, w: float, h: float, round_: boo
 
 
 def _solid(rng: np.random.Generator, ln: float, w: float, h: float) -> objects.Model:
-    """A plain box (low wall, planter, cabinet, container) with its own reflectivity."""
+    """A plain box (low wall, planter, bin, cabinet) with its own reflectivity."""
     return (ln, w, h), [objects._box(-ln / 2, ln / 2, -w / 2, w / 2, 0.0, h, rng.uniform(0.05, 0.6))]
 
 
@@ -386,8 +386,8 @@ def _clutter_item(rng: np.random.Generator) -> tuple[objects.Model, float]:
         )
     if kind < 0.65:  # low wall
         return _solid(rng, rng.uniform(2.0, 8.0), rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.3)), 0.0
-    if kind < 0.85:  # planter, cabinet, kiosk
-        return _solid(rng, rng.uniform(0.8, 3.5), rng.uniform(0.5, 1.5), rng.uniform(0.6, 2.2)), 0.0
+    if kind < 0.85:  # planter, bin, cabinet: smaller than a car (car-sized plain boxes taught cars away)
+        return _solid(rng, rng.uniform(0.6, 2.0), rng.uniform(0.4, 1.0), rng.uniform(0.6, 1.6)), 0.0
     # a pair of pillars (an arcade or a gate)
     gap, side, h = rng.uniform(2.5, 5.0), rng.uniform(0.3, 0.7), rng.uniform(2.5, 4.5)
     refl = rng.uniform(0.1, 0.6)
@@ -401,7 +401,7 @@ def _clutter_item(rng: np.random.Generator) -> tuple[objects.Model, float]:
 
 def _place_street_clutter(lay: _Layout, amount: float) -> None:
     """SimConfig.street_clutter: items along both road edges (in front of facades, in gaps, on open sides)
-    and vegetation blobs and containers scattered off the road. Drawn after everything else, so the base
+    and vegetation blobs scattered off the road. Drawn after everything else, so the base
     world is unchanged; every item is an unlabelled hard negative."""
     rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
     edge = road.half_width + road.sidewalk
@@ -415,11 +415,8 @@ def _place_street_clutter(lay: _Layout, amount: float) -> None:
                     break
             u += rng.uniform(3.0, 12.0) / amount
     for _ in range(int(r * rng.uniform(0.1, 0.3) * amount)):
-        if rng.uniform() < 0.6:
-            d = rng.uniform(1.0, 5.0)
-            model = _porous(rng, d, d * rng.uniform(0.5, 1.0), rng.uniform(0.8, 3.0), True)
-        else:
-            model = _solid(rng, rng.uniform(2.0, 6.0), rng.uniform(1.5, 2.5), rng.uniform(1.2, 2.6))
+        d = rng.uniform(1.0, 5.0)
+        model = _porous(rng, d, d * rng.uniform(0.5, 1.0), rng.uniform(0.8, 3.0), True)
         for _ in range(3):
             v = road.v_c + rng.choice([-1.0, 1.0]) * rng.uniform(edge + 3.0, r)
             if lay.place_road(model, rng.uniform(-r, r), v, rng.uniform(-np.pi, np.pi), -1, 0.2):
