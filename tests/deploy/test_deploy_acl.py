@@ -265,11 +265,18 @@ def test_ros2_keys_are_denied_by_default_and_flow_once_granted(granted: bool) ->
             wk.declare_subscriber("0/lidar/top/**", data)
             wk.liveliness().declare_subscriber("@ros2_lv/0/**", tokens)
             wk.declare_subscriber("lidar/sentinel/points", sentinel)
+            # The sentinel subscriber is the worker's last declaration: once the robot's sentinel publisher matches
+            # it, the router has every earlier one too, so neither the token nor a put below can race a
+            # subscriber (a put or token the router saw first is not replayed to a subscriber without history).
+            beacon = robot.declare_publisher("lidar/sentinel/points", congestion_control=BLOCK)
+            assert wait_matching(beacon)
             token = robot.liveliness().declare_token(ROS_TOKEN_KEY)
             publisher = robot.declare_publisher(ROS_CLOUD_KEY, congestion_control=BLOCK)
             assert wait_matching(publisher) is granted
             publisher.put(b"cdr-cloud")
-            robot.put("lidar/sentinel/points", b"sentinel", congestion_control=BLOCK)
+            # The sentinel follows the token and the cloud on the robot's link, so whatever the router let through
+            # has reached the worker when it arrives.
+            beacon.put(b"sentinel")
             assert sentinel.wait_key("lidar/sentinel/points")
             if granted:
                 assert data.wait_key(ROS_CLOUD_KEY) and tokens.wait_key(ROS_TOKEN_KEY), (
