@@ -4,7 +4,9 @@ A straight road runs through the sensor's position (along the ego heading with p
 ``road_aligned_prob``), optionally crossed by a perpendicular road. Vehicles drive in lanes (aligned with
 the lane direction), park at the road edge or stand in open lots; pedestrians walk on sidewalks or cross;
 cyclists ride near the road edge. Buildings line the road behind the sidewalks; open sides get trees,
-bushes and fences. Poles, signs, bins and parked trailers complete the clutter. Every footprint is placed
+bushes and fences. Poles, signs, bins and parked trailers complete the clutter; ``SimConfig.street_clutter`` adds
+porous hedges and shrubs, low walls, planters, cabinets and pillars along the road edges and vegetation clumps off
+the road, drawn after everything else. Every footprint is placed
 by rejection sampling against all earlier footprints (oriented rectangles in bird's-eye view), so nothing
 overlaps. Labels: the five CLASS_NAMES classes only; trailers and all other clutter are not labelled
 (no box at all), which makes them hard negatives. Label boxes are ``LABEL_MARGIN_M`` looser than the
