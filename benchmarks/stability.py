@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 from fsd.data.readers import read_frame  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
 from fsd.model.sst import SparseWindowEncoder  # noqa: E402
+from fsd.structures import transform_points  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real"
 KITTI_DIR = REAL / "kitti" / "training" / "velodyne"
@@ -61,13 +62,6 @@ def rigid(shift_x: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
     return m
 
 
-def moved(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """points [N, F] with xyz moved by a 4 x 4 rigid transform (other channels kept)."""
-    out = points.copy()
-    out[:, :3] = points[:, :3] @ transform[:3, :3].T.astype(np.float32) + transform[:3, 3].astype(np.float32)
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="cpu")
@@ -93,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     blocks = (
         [base.encoder.flat_block] if args.flat_block is None else [int(b) for b in args.flat_block.split(",")]
     )
+    motions = {
+        f"shift {args.shift * 100:g} cm": rigid(shift_x=args.shift),
+        f"yaw {args.yaw:g} deg": rigid(yaw_deg=args.yaw),
+    }
     print(f"| flat_block | test | {' | '.join(name for name, _ in scans)} | all |")
     print("|---" * (len(scans) + 3) + "|")
     for block in blocks:
@@ -101,10 +99,6 @@ def main(argv: list[str] | None = None) -> int:
         encoder = det.model.encoder
         assert isinstance(encoder, SparseWindowEncoder)  # the FSD model's, which reads its own EncoderConfig
         encoder.cfg = cfg.encoder
-        motions = {
-            f"shift {args.shift * 100:g} cm": rigid(shift_x=args.shift),
-            f"yaw {args.yaw:g} deg": rigid(yaw_deg=args.yaw),
-        }
         lift, mount, counts = [], [], []
         rigid_rows: dict[str, list[tuple[int, int]]] = {name: [] for name in motions} if args.rigid else {}
         for _, path in scans:
@@ -112,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             auto = read_frame(path, ground_z_offset="auto")
             lifted = ref.points.copy()
             lifted[:, 2] += args.lift
-            extra = [moved(ref.points, motions[name]) for name in rigid_rows]
+            extra = [transform_points(ref.points, motions[name]) for name in rigid_rows]
             a, b, c, *rest = det.predict([ref.points, lifted, auto.points, *extra])
             lift.append(kept(a, b, args.score))
             a_s = a.transformed(ref.sensor_from_canonical)

@@ -139,7 +139,7 @@ class TestConfig:
     # float32; coordinates, SIR, boxes and scores stay float32. Training ignores it.
     precision: Precision = "fp32"
     # per class, subtracted from group correction's "reversed" logit before it flips a box's heading (empty: 0 for
-    # every class); chosen on validation (benchmarks/tune_inference.py --flip-bias)
+    # every class); chosen on validation (benchmarks/tune_flip_bias.py)
     flip_bias: tuple[float, ...] = ()
 
 

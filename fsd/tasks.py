@@ -40,6 +40,12 @@ def run_train(args):
     elif args.variant:
         cfg = cfg.with_variant(args.variant)
     cfg = train_overrides(cfg, getattr(args, "stage2_direction", False), getattr(args, "flat_block", None))
+    tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
+    if tilt_deg < 0:
+        raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
+    clutter = getattr(args, "street_clutter", 0.0) or 0.0
+    if clutter < 0:
+        raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -54,16 +60,10 @@ def run_train(args):
         extra={
             "preset": args.preset,
             "variant": args.variant or cfg.variant,
-            "tilt_deg": getattr(args, "tilt_deg", 0.0),
-            "street_clutter": getattr(args, "street_clutter", 0.0),
+            "tilt_deg": tilt_deg,
+            "street_clutter": clutter,
         },
     )
-    tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
-    if tilt_deg < 0:
-        raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
-    clutter = getattr(args, "street_clutter", 0.0) or 0.0
-    if clutter < 0:
-        raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
     from fsd.sim import SimConfig
 
     sim_cfg = replace(SimConfig.training(), street_clutter=clutter)

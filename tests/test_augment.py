@@ -192,7 +192,7 @@ def test_tilt_rolls_and_pitches_the_cloud_and_recounts(frames):
     assert np.array_equal(t.num_points, counts_oracle(t.points, t.boxes))  # recounted
     assert np.array_equal(t.labels, f.labels) and np.array_equal(t.points[:, 3:], f.points[:, 3:])
     # augment() applies it only when tilt_std > 0, deterministically per generator
-    off = augment(f, np.random.default_rng(3), replace(AugmentConfig.disabled()))
+    off = augment(f, np.random.default_rng(3), AugmentConfig.disabled())
     assert np.array_equal(off.points, f.points)
     cfg = replace(AugmentConfig.disabled(), tilt_std=np.radians(1.0))
     on = augment(f, np.random.default_rng(3), cfg)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fsd.structures import Detections
+from fsd.structures import Detections, transform_points
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def test_moved_cloud_and_boxes_moved_back(stability):
     rng = np.random.default_rng(0)
     points = np.c_[rng.uniform(-40, 40, (50, 3)), rng.uniform(0, 1, (50, 1))].astype(np.float32)
     m = stability.rigid(shift_x=0.2, yaw_deg=0.5)
-    out = stability.moved(points, m)
+    out = transform_points(points, m)
     np.testing.assert_array_equal(out[:, 3], points[:, 3])  # intensity untouched
     np.testing.assert_allclose(out[:, :3], points[:, :3] @ m[:3, :3].T + m[:3, 3], atol=1e-4)
     assert np.abs(out[:, :3] - points[:, :3]).max() > 0.2  # it did move them

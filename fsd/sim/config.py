@@ -81,7 +81,8 @@ class SimConfig:
     road_aligned_prob: float = 0.85  # probability that the road runs along the ego heading (x)
     # Extra street clutter (hard negatives that real streets have and the base world lacks): porous hedges and
     # vegetation blobs, low walls, planters, bins, cabinets and pillars along the road edges, vegetation blobs
-    # in open areas (no car-sized plain boxes: they taught real cars away). 0 turns it off and leaves every frame of the base world bit-identical; 1 is the trained amount.
+    # in open areas (no car-sized plain boxes: they taught real cars away). 0 turns it off and leaves every
+    # frame of the base world bit-identical; 1 is the amount the fine-tunes used.
     street_clutter: float = 0.0
 
     @staticmethod

@@ -6,8 +6,7 @@ the lane direction), park at the road edge or stand in open lots; pedestrians wa
 cyclists ride near the road edge. Buildings line the road behind the sidewalks; open sides get trees,
 bushes and fences. Poles, signs, bins and parked trailers complete the clutter; ``SimConfig.street_clutter`` adds
 porous hedges and shrubs, low walls, planters, cabinets and pillars along the road edges and vegetation clumps off
-the road, drawn after everything else. Every footprint is placed
-by rejection sampling against all earlier footprints (oriented rectangles in bird's-eye view), so nothing
+the road, drawn after everything else. Every footprint is placed by rejection sampling against all earlier footprints (oriented rectangles in bird's-eye view), so nothing
 overlaps. Labels: the five CLASS_NAMES classes only; trailers and all other clutter are not labelled
 (no box at all), which makes them hard negatives. Label boxes are ``LABEL_MARGIN_M`` looser than the
 solids (sides and top).
@@ -381,11 +380,10 @@ def _clutter_item(rng: np.random.Generator) -> tuple[objects.Model, float]:
     kind = rng.uniform()
     if kind < 0.3:  # hedge
         return _porous(rng, rng.uniform(2.0, 10.0), rng.uniform(0.6, 1.5), rng.uniform(0.8, 2.0), False), 0.0
-    if kind < 0.45:  # shrub or small tree crown near the ground
+    if kind < 0.45:  # shrub or small tree crown near the ground, any orientation
         d = rng.uniform(1.0, 4.0)
-        return _porous(rng, d, d * rng.uniform(0.6, 1.0), rng.uniform(0.8, 2.5), True), rng.uniform(
-            -np.pi, np.pi
-        )
+        shrub = _porous(rng, d, d * rng.uniform(0.6, 1.0), rng.uniform(0.8, 2.5), True)
+        return shrub, rng.uniform(-np.pi, np.pi)
     if kind < 0.65:  # low wall
         return _solid(rng, rng.uniform(2.0, 8.0), rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.3)), 0.0
     if kind < 0.85:  # planter, bin, cabinet: smaller than a car (car-sized plain boxes taught cars away)
@@ -402,9 +400,9 @@ def _clutter_item(rng: np.random.Generator) -> tuple[objects.Model, float]:
 
 
 def _place_street_clutter(lay: _Layout, amount: float) -> None:
-    """SimConfig.street_clutter: items along both road edges (in front of facades, in gaps, on open sides)
-    and vegetation blobs scattered off the road. Drawn after everything else, so the base
-    world is unchanged; every item is an unlabelled hard negative."""
+    """SimConfig.street_clutter: items along both road edges (in front of facades, in gaps, on open sides) and
+    vegetation blobs scattered off the road. Drawn after everything else, so the base world is unchanged; every
+    item is an unlabelled hard negative."""
     rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
     edge = road.half_width + road.sidewalk
     for side in (-1.0, 1.0):
