@@ -32,7 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="fine-tune: start from this checkpoint's weights and architecture (new optimiser and LR schedule)",
     )
     tr.add_argument(
-        "--train-only", default=None, help="train only this module (e.g. correction.flip); the rest is frozen"
+        "--train-only",
+        default=None,
+        help="train only these modules (comma-separated, e.g. correction.flip); the rest is frozen",
+    )
+    tr.add_argument(
+        "--init-modules",
+        default=None,
+        help="with --init: load only the weights under these modules (comma-separated, e.g. "
+        "vfe,encoder,seg_head); the others start fresh",
     )
     tr.add_argument(
         "--stage2-direction",
@@ -45,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="cut the encoder's flat attention groups per block of N x N windows (0: per sample); "
         "overrides the preset's or the --init checkpoint's value",
+    )
+    tr.add_argument(
+        "--seg-class-weight",
+        default=None,
+        help="softmax segmentation: weight of each class's foreground points, comma-separated in class order "
+        "(e.g. 1,1,1,3,3); overrides the preset's or the --init checkpoint's value",
     )
     tr.add_argument(
         "--tilt-deg",

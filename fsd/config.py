@@ -55,6 +55,9 @@ class HeadConfig:
     # boxes never overlap), cross entropy with a low background weight
     seg_loss: Literal["focal", "softmax"] = "focal"
     bg_weight: float = 0.1  # softmax only: class weight of background (official AV2: 0.1)
+    # softmax only: weight of each class's foreground points (empty: 1 for every class); a car has tens of times
+    # the points of a pedestrian, so per point the small classes hardly count
+    class_weight: tuple[float, ...] = ()
     # "sqrt": L1 on sign(d)sqrt|d| codes (official); "metric": L1 in metres divided by the object's size scale
     # (half its BEV diagonal, at least 0.5 m), so a truck's 2 m error counts like a car's 1 m error
     vote_loss: Literal["sqrt", "metric"] = "sqrt"
@@ -186,6 +189,12 @@ class FSDConfig:
         }
         if self.test.flip_bias:  # empty: no bias
             per_class["test.flip_bias"] = self.test.flip_bias
+        if self.head.class_weight:  # empty: 1 for every class
+            per_class["head.class_weight"] = self.head.class_weight
+            if self.head.seg_loss != "softmax":
+                raise ValueError("head.class_weight needs the softmax segmentation loss (head.seg_loss)")
+            if any(v <= 0 for v in self.head.class_weight):
+                raise ValueError(f"head.class_weight must be positive, got {self.head.class_weight}")
         for name, values in per_class.items():
             if len(values) != k:
                 raise ValueError(f"{name} has {len(values)} entries for {k} classes {self.class_names}")

@@ -68,6 +68,8 @@ def segmentation_losses(
     if head.seg_loss == "softmax":
         # cross entropy over K classes + background (last), background weighted down; mean over weights
         weights = torch.ones(k + 1, device=seg_logits.device)
+        if head.class_weight:
+            weights[:k] = torch.tensor(head.class_weight, dtype=weights.dtype, device=weights.device)
         weights[k] = head.bg_weight
         ce = F.cross_entropy(seg_logits, labels, reduction="none")  # [N]
         point_w = weights[labels]  # [N]

@@ -20,6 +20,8 @@ def run_train(args):
         raise SystemExit(f"--data {args.data!r}: only 'sim' training data is supported")
     cfg = PRESETS[args.preset]
     step_offset = 0
+    if getattr(args, "init_modules", None) and not getattr(args, "init", None):
+        raise SystemExit("--init-modules needs --init (the checkpoint to take those weights from)")
     if getattr(args, "init", None):
         import torch
 
@@ -39,7 +41,12 @@ def run_train(args):
         factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
     elif args.variant:
         cfg = cfg.with_variant(args.variant)
-    cfg = train_overrides(cfg, getattr(args, "stage2_direction", False), getattr(args, "flat_block", None))
+    cfg = train_overrides(
+        cfg,
+        getattr(args, "stage2_direction", False),
+        getattr(args, "flat_block", None),
+        getattr(args, "seg_class_weight", None),
+    )
     tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
@@ -57,6 +64,7 @@ def run_train(args):
         init=getattr(args, "init", None),
         step_offset=step_offset,
         train_only=getattr(args, "train_only", None),
+        init_modules=getattr(args, "init_modules", None),
         extra={
             "preset": args.preset,
             "variant": args.variant or cfg.variant,
@@ -82,14 +90,23 @@ def run_train(args):
     )
 
 
-def train_overrides(cfg, stage2_direction: bool = False, flat_block: int | None = None):
-    """The architecture `fsd train` builds: cfg with --stage2-direction and --flat-block applied."""
+def train_overrides(
+    cfg, stage2_direction: bool = False, flat_block: int | None = None, seg_class_weight: str | None = None
+):
+    """The architecture `fsd train` builds: cfg with --stage2-direction, --flat-block and --seg-class-weight
+    applied."""
     if stage2_direction:
         cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
     if flat_block is not None:
         if flat_block < 0:
             raise SystemExit(f"--flat-block {flat_block}: must be >= 0")
         cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=flat_block))
+    if seg_class_weight:
+        try:
+            weights = tuple(float(v) for v in seg_class_weight.split(","))
+            cfg = replace(cfg, head=replace(cfg.head, class_weight=weights))
+        except ValueError as err:
+            raise SystemExit(f"--seg-class-weight {seg_class_weight!r}: {err}") from err
     return cfg
 
 

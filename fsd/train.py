@@ -51,6 +51,9 @@ class TrainConfig:
     # train only the parameters under this module path (e.g. "correction.flip"); the rest is frozen and runs in
     # eval mode (BatchNorm statistics kept); with init, only modules under it may be missing from the checkpoint
     train_only: str | None = None
+    # with init: load only the weights under these comma-separated module paths (e.g. "vfe,encoder,seg_head");
+    # every other weight starts fresh (the Table 5 ablation's shared stage 1)
+    init_modules: str | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -75,17 +78,34 @@ def frames_to_batch(frames: Sequence[Frame], cfg: FSDConfig, device, step: int, 
     return batch, targets
 
 
-def _under(name: str, prefix: str) -> bool:
+def _prefixes(paths: str | None) -> tuple[str, ...]:
+    """Comma-separated module paths ("sir,box_head") as a tuple; None or empty: ()."""
+    return tuple(p.strip() for p in (paths or "").split(",") if p.strip())
+
+
+def _under(name: str, prefix: str | tuple[str, ...]) -> bool:
+    """name is the module path prefix, or lies under it (any of them, for a tuple)."""
+    if isinstance(prefix, tuple):
+        return any(_under(name, p) for p in prefix)
     return name == prefix or name.startswith(prefix + ".")
 
 
-def load_init(model: nn.Module, state: dict, train_only: str | None) -> None:
-    """Load a fine-tune's starting weights: strict, except that modules under train_only may be new."""
+def load_init(model: nn.Module, state: dict, train_only: str | None, init_modules: str | None = None) -> None:
+    """Load a fine-tune's starting weights: strict, except that modules under train_only may be new.
+
+    With init_modules, only the checkpoint's weights under those module paths are loaded (each of them must
+    match the model), and every other weight of the model keeps its fresh initialisation."""
+    keep = _prefixes(init_modules)
+    if keep:
+        state = {k: v for k, v in state.items() if _under(k, keep)}
+        if not state:
+            raise ValueError(f"--init checkpoint has no weights under {init_modules!r}")
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as err:  # shape mismatches raise even when not strict
         raise ValueError(f"--init checkpoint does not match the model: {err}") from err
-    bad = [k for k in missing if not (train_only and _under(k, train_only))]
+    allowed = _prefixes(train_only)
+    bad = [k for k in missing if not (allowed and _under(k, allowed)) and not (keep and not _under(k, keep))]
     if bad or unexpected:
         raise ValueError(
             f"--init checkpoint does not match the model: missing {bad}, unexpected {list(unexpected)}"
@@ -93,23 +113,27 @@ def load_init(model: nn.Module, state: dict, train_only: str | None) -> None:
 
 
 def freeze_except(model: nn.Module, prefix: str) -> None:
-    """requires_grad only for parameters under the module path prefix; raises if there are none."""
+    """requires_grad only for parameters under the module path(s) prefix (comma-separated); raises if there
+    are none."""
+    paths = _prefixes(prefix)
     trainable = 0
     for name, p in model.named_parameters():
-        p.requires_grad_(_under(name, prefix))
+        p.requires_grad_(_under(name, paths))
         trainable += int(p.requires_grad)
     if trainable == 0:
         raise ValueError(f"train_only={prefix!r} names no parameter of the model")
 
 
 def set_frozen_eval(model: nn.Module, prefix: str) -> None:
-    """Eval mode (no dropout, BatchNorm statistics kept) for every submodule outside prefix; the root stays in
-    training mode, so the forward still takes the training paths (targets, proposals, losses)."""
+    """Eval mode (no dropout, BatchNorm statistics kept) for every submodule outside the module path(s) prefix
+    (comma-separated); the root stays in training mode, so the forward still takes the training paths (targets,
+    proposals, losses)."""
+    paths = _prefixes(prefix)
     for name, module in model.named_modules():
-        if name and not _under(name, prefix):
+        if name and not _under(name, paths):
             module.eval()
     for name, module in model.named_modules():
-        if name and _under(name, prefix):
+        if name and _under(name, paths):
             module.train()
 
 
@@ -173,7 +197,7 @@ def train(
     model = (model_factory or FSD)(cfg).to(device)
     if tcfg.init:
         init = torch.load(tcfg.init, map_location=device, weights_only=False)
-        load_init(model, init["model"], tcfg.train_only)
+        load_init(model, init["model"], tcfg.train_only, tcfg.init_modules)
     if tcfg.train_only:
         freeze_except(model, tcfg.train_only)
     opt = torch.optim.AdamW(param_groups(model, tcfg.weight_decay), lr=tcfg.lr, betas=(0.9, 0.999))

@@ -160,3 +160,50 @@ def test_train_overrides_set_the_flat_block_and_the_direction_head():
     assert train_overrides(out, flat_block=0).encoder.flat_block == 0
     with pytest.raises(SystemExit, match="flat-block"):
         train_overrides(base, flat_block=-1)
+    weighted = train_overrides(base, seg_class_weight="1,1,1,3,3")
+    assert weighted.head.class_weight == (1.0, 1.0, 1.0, 3.0, 3.0)
+    assert replace(weighted, head=base.head) == base
+    for bad in ("1,2", "1,1,1,x,3", "1,1,1,0,3"):
+        with pytest.raises(SystemExit, match="seg-class-weight"):
+            train_overrides(base, seg_class_weight=bad)
+
+
+def test_init_modules_loads_only_the_shared_stage_and_trains_the_rest_fresh(tmp_path, one_thread):
+    """The Table 5 ablation's protocol: every variant takes the same stage 1 (voxel encoder, backbone,
+    segmentation) from one checkpoint, frozen, and trains its own recognition stage from a fresh start."""
+    from fsd.model.fsd import FSD
+
+    source = SimTrainSource(2, SIM, augment=False)
+    first = _weights(
+        train(CFG, source, tmp_path / "a", TrainConfig(steps=2, batch_size=1, num_frames=2), progress=False)
+    )
+    shared = ("vfe.", "encoder.", "seg_head.")
+    agg = CFG.with_variant("agg")
+    tune = TrainConfig(
+        steps=2,
+        batch_size=1,
+        num_frames=2,
+        lr=0.0,  # no update: the weights are exactly what the fine-tune started from
+        init=str(tmp_path / "a" / "model.pt"),
+        init_modules="vfe,encoder,seg_head",
+        train_only="agg,box_head",
+        seed=9,
+    )
+    torch.manual_seed(tune.seed)
+    fresh = FSD(agg).state_dict()
+    out = _weights(train(agg, source, tmp_path / "b", tune, progress=False))
+    assert any(k.startswith("agg.") for k in out)
+    for k, v in out.items():
+        if k.startswith(shared):
+            assert torch.equal(v, first[k]), k  # loaded, and frozen statistics kept
+        else:
+            assert torch.equal(v, fresh[k]), k  # never taken from the checkpoint
+    # the trained modules do learn, the shared ones stay frozen
+    moving = replace(tune, lr=1e-2, steps=3)
+    out = _weights(train(agg, source, tmp_path / "c", moving, progress=False))
+    assert all(torch.equal(out[k], first[k]) for k in out if k.startswith(shared))
+    assert any(not torch.equal(out[k], fresh[k]) for k in out if k.startswith(("agg.", "box_head.")))
+    # a listed module that does not match the model is refused
+    plain = CFG.with_variant("plain")
+    with pytest.raises(ValueError, match="does not match"):
+        train(plain, source, tmp_path / "d", replace(tune, train_only="voxel_head"), progress=False)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import pytest
 import torch
 from fsd_helpers import TINY, batch_of, permissive
 
@@ -87,6 +88,18 @@ def test_softmax_seg_loss_is_low_for_correct_labels_and_weights_background_down(
     l_bg = float(segmentation_losses(model.cfg, bad_bg, votes, xyz, point_box, targets)["loss_sem"])
     l_fg = float(segmentation_losses(model.cfg, bad_fg, votes, xyz, point_box, targets)["loss_sem"])
     assert math.isclose(l_bg / l_fg, RECIPE.head.bg_weight, rel_tol=1e-3)
+    # a class weight of 3 on the object's class: its wrong point costs 3 times what it did against background
+    c = int(targets.labels[0])
+    heavy = replace(
+        model.cfg, head=replace(model.cfg.head, class_weight=tuple(3.0 if i == c else 1.0 for i in range(k)))
+    )
+    l_bg3 = float(segmentation_losses(heavy, bad_bg, votes, xyz, point_box, targets)["loss_sem"])
+    l_fg3 = float(segmentation_losses(heavy, bad_fg, votes, xyz, point_box, targets)["loss_sem"])
+    assert math.isclose(l_bg3 / l_fg3, RECIPE.head.bg_weight / 3.0, rel_tol=1e-3)
+    with pytest.raises(ValueError, match="class_weight"):
+        replace(model.cfg, head=replace(model.cfg.head, class_weight=(1.0, 2.0)))
+    with pytest.raises(ValueError, match="softmax"):
+        replace(model.cfg, head=replace(model.cfg.head, seg_loss="focal", class_weight=(1.0,) * k))
 
 
 def test_metric_vote_loss_is_size_normalised(small_frames):
