@@ -4,7 +4,7 @@
 # Run from the repository root after `make venv`. TRAIN=0 skips training (reuses the run directories).
 #
 # Two protocols:
-# - STAGE1=<checkpoint> (the one documented in docs/BENCHMARKS.md, e.g. STAGE1=fsd/weights/cpu.pt STEPS=2000):
+# - STAGE1=<checkpoint> (the one documented in docs/BENCHMARKS.md: STEPS=2000 and the weights of commit a6e7127):
 #   every variant takes the same stage 1 from that checkpoint, frozen (voxel encoder and backbone; for the
 #   grouping variants also the segmentation and vote head), and trains its own recognition stage from a fresh
 #   start: plain its voxel box head, agg its pooling layer and box head, nogc SIR and the box head, full SIR,

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about 1.5 hours
-# of training for the shipped model and about 75 for the ablation (run side by side, one torch thread each),
+# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about five hours
+# of training for the shipped model and about an hour for the ablation (one torch thread each),
 # then a few minutes of tuning, evaluation and benchmarks. Run from the repository root after `make venv`.
 set -euo pipefail
 BIN=.venv/bin
@@ -40,6 +40,15 @@ $BIN/python -c "import torch; c = torch.load('runs/cpu_v5_fb8/model.pt', weights
 c['config']['grouping']['fg_cap'] = 'voxel'; torch.save(c, 'fsd/weights/cpu.pt')"
 $BIN/python benchmarks/tune_flip_bias.py --checkpoint fsd/weights/cpu.pt --frames 40 --write fsd/weights/cpu.pt \
   --json docs/metrics/fsd_flip_bias.json
+# 2b. Those were the weights of commit a6e7127 (the Table 5 ablation's stage 1, step 6). The shipped weights: a
+#     class-weighted fine-tune of them (pedestrian and cyclist points 3x in the segmentation loss), keeping their
+#     inference settings (docs/TRAINING.md).
+cp fsd/weights/cpu.pt runs/stage1.pt
+OMP_NUM_THREADS=1 $BIN/fsd train --init runs/stage1.pt --seg-class-weight 1,1,1,3,3 --steps 4000 --lr 5e-4 --seed 23 \
+  --threads 1 --out runs/cpu_v10_pedw
+$BIN/python -c "import torch; a = torch.load('runs/stage1.pt', weights_only=False); \
+c = torch.load('runs/cpu_v10_pedw/model.pt', weights_only=False); c['inference_tuned'] = a['inference_tuned']; \
+torch.save(c, 'fsd/weights/cpu.pt')"
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json
@@ -65,5 +74,6 @@ $BIN/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json docs/metrics
 # 5. Range scaling, FSD (trained weights) vs the dense counterpart (cost only), one process.
 $BIN/fsd bench range --fsd fsd/weights/cpu.pt --json docs/metrics/range.json --png docs/range_scaling.png
 
-# 6. Paper Table 5 ablation + the dense counterpart, same (smaller) budget for each: benchmarks/ablation.sh.
-STEPS=800 bash benchmarks/ablation.sh
+# 6. Paper Table 5 ablation, every variant's recognition stage trained 2000 steps on the shared stage 1 of step 2b's
+#    starting weights (benchmarks/ablation.sh; STAGE1 unset: the older from-scratch protocol with the dense model).
+STAGE1=runs/stage1.pt STEPS=2000 bash benchmarks/ablation.sh

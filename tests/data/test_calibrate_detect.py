@@ -61,7 +61,7 @@ def test_kitti_counts_and_labelled_objects(detector, real_dir, i):
     reason="the shipped detector is not stable to small shifts: lifting the configured KITTI 000001 cloud by "
     "1 cm alone leaves 8 of 18 (score >= 0.3) boxes within 0.2 m of their match; the estimate (1.749 m, "
     "roll 0.16, pitch 0.70 deg) leaves 3 of 18; over the 7 real scans 77% and 23% (benchmarks/stability.py, "
-    "2026-12-15 fine-tune). A rigid 20 cm shift or 0.5 degree turn of the configured clouds leaves as few (30%, 26%; "
+    "the weights of a6e7127). A rigid 20 cm shift or 0.5 degree turn of the configured clouds leaves as few (30%, 26%; "
     "stability.py --rigid) and simulated frames keep 84% under the shift: issue 17's 'same boxes within 0.2 m' needs "
     "a model that is steady on real scans, not a better estimate.",
 )
