@@ -83,11 +83,9 @@ def _prefixes(paths: str | None) -> tuple[str, ...]:
     return tuple(p.strip() for p in (paths or "").split(",") if p.strip())
 
 
-def _under(name: str, prefix: str | tuple[str, ...]) -> bool:
-    """name is the module path prefix, or lies under it (any of them, for a tuple)."""
-    if isinstance(prefix, tuple):
-        return any(_under(name, p) for p in prefix)
-    return name == prefix or name.startswith(prefix + ".")
+def _under(name: str, prefixes: tuple[str, ...]) -> bool:
+    """name is one of the module paths, or lies under one of them."""
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
 
 
 def load_init(model: nn.Module, state: dict, train_only: str | None, init_modules: str | None = None) -> None:
@@ -104,8 +102,9 @@ def load_init(model: nn.Module, state: dict, train_only: str | None, init_module
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as err:  # shape mismatches raise even when not strict
         raise ValueError(f"--init checkpoint does not match the model: {err}") from err
-    allowed = _prefixes(train_only)
-    bad = [k for k in missing if not (allowed and _under(k, allowed)) and not (keep and not _under(k, keep))]
+    # a weight may be missing from the checkpoint if it is trained anew, or was never asked for
+    trained, loaded = _prefixes(train_only), keep
+    bad = [k for k in missing if not _under(k, trained) and (not loaded or _under(k, loaded))]
     if bad or unexpected:
         raise ValueError(
             f"--init checkpoint does not match the model: missing {bad}, unexpected {list(unexpected)}"

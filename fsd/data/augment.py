@@ -5,8 +5,8 @@ flips (about the x and the y axis, p = 0.5 each), then a global rotation about z
 Gaussian translation; optionally (``tilt_std`` > 0, off by default) a small roll and pitch of the whole cloud about
 the origin, so a detector meets the ground slightly off level, as it does under a mounting estimate off by a
 degree (boxes keep their yaw-only orientation; ``num_points`` is recounted). Everything is numpy and deterministic
-given the ``np.random.Generator``; frames are never modified in place. Transforms preserve which points lie in which box, so ``num_points`` is kept by
-the rigid steps and recounted after pasting.
+given the ``np.random.Generator``; frames are never modified in place. Transforms preserve which points lie in
+which box, so ``num_points`` is kept by the rigid steps and recounted after pasting.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ the lane direction), park at the road edge or stand in open lots; pedestrians wa
 cyclists ride near the road edge. Buildings line the road behind the sidewalks; open sides get trees,
 bushes and fences. Poles, signs, bins and parked trailers complete the clutter; ``SimConfig.street_clutter`` adds
 porous hedges and shrubs, low walls, planters, cabinets and pillars along the road edges and vegetation clumps off
-the road, drawn after everything else. Every footprint is placed by rejection sampling against all earlier footprints (oriented rectangles in bird's-eye view), so nothing
-overlaps. Labels: the five CLASS_NAMES classes only; trailers and all other clutter are not labelled
+the road, drawn after everything else. Every footprint is placed by rejection sampling against all earlier
+footprints (oriented rectangles in bird's-eye view), so nothing overlaps. Labels: the five CLASS_NAMES classes only; trailers and all other clutter are not labelled
 (no box at all), which makes them hard negatives. Label boxes are ``LABEL_MARGIN_M`` looser than the
 solids (sides and top).
 """
