@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from datetime import datetime, timezone
@@ -22,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fsd.detector import load_detector  # noqa: E402
+from fsd.ops.hardware import machine_info  # noqa: E402
 
 KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
 
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     b, s = float(np.median(together)), float(np.median(singles))
     result = {
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.node()} {platform.machine()}, torch {torch.__version__}",
+        "machine": machine_info(),
         "checkpoint": args.checkpoint,
         "clouds": what,
         "threads": torch.get_num_threads(),

@@ -33,6 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fsd.ops.hardware import machine_info  # noqa: E402
 from schemas import DetectionsV1, LatencyV1  # noqa: E402
 from service.codec import encode_cloud  # noqa: E402
 from service.demo import free_port  # noqa: E402
@@ -245,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     parts = set(args.parts.split(","))
     result = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cpus, {platform.python_version()}",
+        "machine": {**machine_info(), "host": platform.node(), "cpus": os.cpu_count()},
         "device": args.device,
         "checkpoint": ckpt,
     }

@@ -36,11 +36,15 @@ KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "v
 
 
 def machine() -> str:
-    """One line naming the machine: host, cpus, load, python."""
+    """One line naming the machine: host, CPU model and torch's capability, cpus, load, python, torch."""
+    import torch
+
+    from fsd.ops.hardware import cpu_capability, cpu_model
+
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     return (
-        f"{platform.node()} {platform.machine()}, {os.cpu_count()} cpus (load {load}), "
-        f"python {platform.python_version()}"
+        f"{platform.node()} {cpu_model()} ({cpu_capability()}), {os.cpu_count()} cpus (load {load}), "
+        f"python {platform.python_version()}, torch {torch.__version__}"
     )
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fsd.ops.hardware import machine_info
+
 AV2_FIXTURE = (
     Path(__file__).resolve().parents[1]
     / "../shared/data/real/av2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -116,4 +118,5 @@ def run_latency(args) -> dict:
         "peak_mem_mb": round(peak, 1),
         "peak_mem_note": "CPU: process peak RSS (includes the loaded input and Python); CUDA: max allocated",
         "rss_before_mb": round(rss_before, 1),
+        "machine": machine_info(_precision_used(model, args.device)),
     }

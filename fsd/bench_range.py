@@ -33,7 +33,6 @@ import ctypes
 import gc
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -48,6 +47,7 @@ import torch
 from fsd.config import FSDConfig
 from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
 from fsd.model.types import PointBatch
+from fsd.ops.hardware import cpu_capability, cpu_model, machine_info
 
 REPO = Path(__file__).resolve().parents[1]
 AV2_LOG = (
@@ -143,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = run_benchmark(inputs, ranges, sparsities, args)
     report["command"] = " ".join(["fsd bench range", *(sys.argv[1:] if argv is None else argv)])
+    report["machine"] = machine_info()
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2))
     print(format_table(report))
@@ -427,14 +428,7 @@ def _time_pair(models: dict, batch: PointBatch, warmup: int, runs: int, device, 
 def _device_name(device: torch.device, threads: int) -> str:
     if device.type == "cuda":
         return f"cuda: {torch.cuda.get_device_name(device)}"
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = f"{cpu_model()} ({cpu_capability()})"
     return f"cpu: {cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads"
 
 

@@ -18,7 +18,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--variant", default=None, choices=["plain", "agg", "nogc", "full", "dense"])
     tr.add_argument("--dense-range", type=float, default=51.2, help="dense variant: BEV grid half-size, m")
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    tr.add_argument("--data", default="sim", help="training data (sim)")
+    tr.add_argument(
+        "--data",
+        default="sim",
+        help="training data: sim, or sim+SPLIT to mix in a real labelled split (e.g. sim+av1-train:DIR)",
+    )
+    tr.add_argument(
+        "--real-share",
+        type=float,
+        default=0.5,
+        help="with sim+SPLIT: share of training frames drawn from SPLIT",
+    )
+    tr.add_argument(
+        "--trans-xy", type=float, default=0.0, help="std (m) of the random x and y translation augmentation"
+    )
     tr.add_argument("--steps", type=int, default=1000)
     tr.add_argument("--batch-size", type=int, default=2)
     tr.add_argument("--lr", type=float, default=2e-3)
@@ -27,6 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--no-augment", action="store_true")
     tr.add_argument("--no-resume", action="store_true")
+    tr.add_argument(
+        "--keep-checkpoints",
+        action="store_true",
+        help="also keep step_NNNNNN.pt weights at every checkpoint (to choose one on validation)",
+    )
     tr.add_argument(
         "--init",
         help="fine-tune: start from this checkpoint's weights and architecture (new optimiser and LR schedule)",
@@ -78,7 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint")
     ev.add_argument("--checkpoint", default="cpu", help="checkpoint path or preset name")
-    ev.add_argument("--data", default="sim:test", help="sim:test, sim:val, kitti:DIR, av2:DIR")
+    ev.add_argument(
+        "--data",
+        default="sim:test",
+        help="sim:test, sim:val, kitti:DIR, av2:DIR, nuscenes:INFO_PKL, av1:DIR, av1-train:DIR, av1-val:DIR",
+    )
+    ev.add_argument(
+        "--score-thresh",
+        type=float,
+        default=None,
+        help="real splits: the score of a reported detection, for false positives and stability "
+        "(default: the checkpoint's reporting threshold)",
+    )
+    ev.add_argument(
+        "--no-stability", action="store_true", help="real splits: skip the stability block (3 more passes)"
+    )
     ev.add_argument("--frames", type=int, default=None)
     ev.add_argument("--batch-size", type=int, default=4)
     ev.add_argument("--device", default="cpu")
@@ -199,6 +231,8 @@ def _main(argv: list[str] | None = None) -> int:
             args.batch_size,
             args.variant,
             args.precision,
+            args.score_thresh,
+            not args.no_stability,
         )
         print(table)
         if args.json:

@@ -83,6 +83,10 @@ class GroupingConfig:
     # (k in 64, 32, ..., 1, the largest that fits the cap; chosen by a fixed hash), which thins dense near objects
     # and leaves sparse far ones whole, then cuts by score what is still over
     fg_cap: Literal["score", "voxel"] = "score"
+    # > 0: with fg_cap "voxel", every voxel keeps at most this many foreground points per class, the same k in
+    # every frame (a local rule: what one part of the scene holds never changes what another keeps);
+    # 0: k is chosen per frame to fit max_fg_per_class, as above
+    fg_voxel_k: int = 0
 
 
 @dataclass(frozen=True)
@@ -144,6 +148,9 @@ class TestConfig:
     # per class, subtracted from group correction's "reversed" logit before it flips a box's heading (empty: 0 for
     # every class); chosen on validation (benchmarks/tune_flip_bias.py)
     flip_bias: tuple[float, ...] = ()
+    # the score a detection needs to be reported by default: fsd detect, the service (without --score-thresh)
+    # and the real-scan false-positive count; chosen on the real validation split (docs/TRAINING.md)
+    report_thresh: float = 0.3
 
 
 @dataclass(frozen=True)

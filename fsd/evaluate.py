@@ -358,3 +358,183 @@ def format_table(result: dict) -> str:
         "| " + " | ".join(_fmt(result["length_breakdown"][b]) for b in bins) + " |",
     ]
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Real scans: centre-distance AP per class group, false positives per frame, stability
+
+
+#: Class groups of the real-scan evaluation and the fewest points a labelled object needs to count.
+REAL_GROUPS: dict[str, tuple[tuple[str, ...], int]] = {
+    "vehicle": (VEHICLE_CLASSES, 20),
+    "pedestrian": (("pedestrian",), 10),
+    "cyclist": (("cyclist",), 10),
+}
+#: Real-scan evaluation geometry (metres): the match radius, the range, the false-positive clearance.
+REAL_MATCH_M = 1.0
+REAL_RANGE_M = 60.0
+REAL_FP_CLEARANCE_M = 2.0
+#: KITTI labels the front camera's view only: detections outside +-40 degrees of +x are not judged.
+KITTI_HALF_FOV_DEG = 40.0
+
+
+def labelled_region(frame: Frame, boxes: np.ndarray) -> np.ndarray:
+    """[D] bool: which boxes lie where the frame's labels are complete enough to judge a detection.
+
+    Everywhere within REAL_RANGE_M (BEV, from the canonical origin), except KITTI (names ``kitti/...``),
+    whose labels cover the front camera's field of view only (+-KITTI_HALF_FOV_DEG about +x).
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    inside = np.hypot(boxes[:, 0], boxes[:, 1]) <= REAL_RANGE_M
+    if frame.name.startswith("kitti/"):
+        inside &= np.abs(np.degrees(np.arctan2(boxes[:, 1], boxes[:, 0]))) <= KITTI_HALF_FOV_DEG
+    return inside
+
+
+def evaluate_real(
+    predictions: Sequence[Detections],
+    frames: Sequence[Frame],
+    class_names: Sequence[str] = CLASS_NAMES,
+    score_thresh: float = 0.3,
+) -> dict:
+    """Real-scan metrics: centre-distance AP per class group and false positives per frame.
+
+    - A labelled object counts when its class is in the group, its BEV centre is within REAL_RANGE_M and
+      inside the labelled region, and it holds at least the group's point count (REAL_GROUPS). Labelled
+      objects of the group that fail these, and labels the detector does not know (label -1), are ignored.
+    - AP per group: detections of the group's classes inside the labelled region, in descending score
+      over all frames, are matched greedily within their frame to the nearest unmatched labelled object
+      of the group within REAL_MATCH_M (BEV centre distance; the class inside a group does not matter).
+      A match to a counted object is a TP, a match to an ignored one (or an unmatched detection within
+      REAL_MATCH_M of a label -1) is ignored, anything else is an FP. VOC all-point AP.
+    - False positives per frame: detections with score >= score_thresh inside the labelled region that
+      lie more than REAL_FP_CLEARANCE_M (BEV) from every label of any class, ignored ones included. Real
+      labels cover objects near the road only, so a box far from every label is counted even when it is
+      a real, unlabelled object: the count is an upper bound.
+    - ``found``: counted objects matched by a detection with score >= score_thresh.
+    """
+    if len(predictions) != len(frames):
+        raise ValueError(f"{len(predictions)} predictions for {len(frames)} frames")
+    names = tuple(class_names)
+    groups: dict[str, dict] = {}
+    for group, (members, min_points) in REAL_GROUPS.items():
+        member_ids = [names.index(m) for m in members if m in names]
+        outcomes, num_gt, found = [], 0, 0
+        for det, frame in zip(predictions, frames, strict=True):
+            g_boxes = np.asarray(frame.boxes, np.float64).reshape(-1, 7)
+            g_labels = np.asarray(frame.labels, np.int64)
+            g_points = (
+                np.asarray(frame.num_points, np.int64)
+                if frame.num_points is not None
+                else np.full(len(g_boxes), 1 << 30)
+            )
+            in_group = np.isin(g_labels, member_ids)
+            counted = in_group & (g_points >= min_points) & labelled_region(frame, g_boxes)
+            ignored = (in_group & ~counted) | (g_labels < 0)
+            gt = in_group | (g_labels < 0)
+            num_gt += int(counted.sum())
+            d_sel = np.isin(det.labels, member_ids) & labelled_region(frame, det.boxes)
+            d_boxes = np.asarray(det.boxes, np.float64)[d_sel]
+            d_scores = np.asarray(det.scores, np.float64)[d_sel]
+            if len(d_boxes) and gt.any():
+                dist = np.linalg.norm(d_boxes[:, None, :2] - g_boxes[None, gt, :2], axis=2)  # [D, G]
+                closeness = np.where(dist <= REAL_MATCH_M, REAL_MATCH_M + 1.0 - dist, -1.0)
+            else:
+                closeness = np.full((len(d_boxes), int(gt.sum())), -1.0)
+            outcome = _greedy_match(closeness, d_scores, ignored[gt], np.zeros(len(d_boxes), bool), 0.0)
+            found += int((outcome.tp & (d_scores >= score_thresh)).sum())
+            outcomes.append(outcome)
+        ap = _ap_from_outcomes(outcomes, num_gt)
+        groups[group] = {"ap": _none_if_nan(ap), "num_gt": num_gt, "found": found}
+    false_pos = []
+    for det, frame in zip(predictions, frames, strict=True):
+        conf = np.asarray(det.boxes, np.float64)[np.asarray(det.scores) >= score_thresh]
+        conf = conf[labelled_region(frame, conf)]
+        g_boxes = np.asarray(frame.boxes, np.float64).reshape(-1, 7)
+        if len(conf) and len(g_boxes):
+            near = np.linalg.norm(conf[:, None, :2] - g_boxes[None, :, :2], axis=2).min(axis=1)
+            false_pos.append(int((near > REAL_FP_CLEARANCE_M).sum()))
+        else:
+            false_pos.append(len(conf))
+    return {
+        "num_frames": len(frames),
+        "score_thresh": score_thresh,
+        "groups": groups,
+        "fp_per_frame": float(np.mean(false_pos)) if false_pos else 0.0,
+        "fp_per_frame_max": int(max(false_pos, default=0)),
+    }
+
+
+#: The stability block's input changes: name -> (dx, dy, dz) metres added to every point.
+STABILITY_MOTIONS: dict[str, tuple[float, float, float]] = {
+    "lift_1cm": (0.0, 0.0, 0.01),
+    "shift_4cm": (0.04, 0.0, 0.0),
+    "shift_4.8m": (4.8, 0.0, 0.0),
+}
+#: A box is kept when the moved cloud gives a box whose 3D centre (moved back) is within this distance.
+STABILITY_KEEP_M = 0.2
+
+
+def kept_boxes(a: Detections, b: Detections, score_thresh: float) -> tuple[int, int]:
+    """(boxes of a with a box of b within STABILITY_KEEP_M (3D centre), boxes of a), both at score >=
+    score_thresh; any class."""
+    boxes_a = np.asarray(a.boxes)[np.asarray(a.scores) >= score_thresh]
+    boxes_b = np.asarray(b.boxes)[np.asarray(b.scores) >= score_thresh]
+    if len(boxes_a) == 0 or len(boxes_b) == 0:
+        return 0, len(boxes_a)
+    dist = np.linalg.norm(boxes_a[:, None, :3] - boxes_b[None, :, :3], axis=2).min(axis=1)
+    return int((dist <= STABILITY_KEEP_M).sum()), len(boxes_a)
+
+
+def stability(predict, frames: Sequence[Frame], base: Sequence[Detections], score_thresh: float) -> dict:
+    """Share of confident boxes kept after each STABILITY_MOTIONS change of the cloud.
+
+    predict: a list of point arrays -> a list of Detections (a Detector's predict); base: its output on the
+    unchanged frames. Each moved cloud's boxes are moved back before they are compared.
+    """
+    out: dict[str, dict] = {}
+    for name, (dx, dy, dz) in STABILITY_MOTIONS.items():
+        kept, total, worst = 0, 0, 1.0
+        for frame, ref in zip(frames, base, strict=True):
+            pts = np.array(frame.points, copy=True)
+            pts[:, :3] += np.asarray((dx, dy, dz), pts.dtype)
+            moved = predict([pts])[0]
+            back = Detections(
+                moved.boxes - np.asarray((dx, dy, dz, 0, 0, 0, 0), moved.boxes.dtype),
+                moved.scores,
+                moved.labels,
+            )
+            k, n = kept_boxes(ref, back, score_thresh)
+            kept, total = kept + k, total + n
+            if n:
+                worst = min(worst, k / n)
+        out[name] = {
+            "kept": kept,
+            "boxes": total,
+            "share": kept / total if total else None,
+            "worst_frame": worst,
+        }
+    return out
+
+
+def format_real_table(result: dict) -> str:
+    """Markdown table of an ``evaluate_real`` result (and its ``stability`` block when present)."""
+    groups = result["groups"]
+    header = [f"{g} AP (found/n)" for g in groups] + [f"FP/frame (score >= {result['score_thresh']:g})"]
+    stab = result.get("stability") or {}
+    header += [f"kept {name}" for name in stab]
+    row = [f"{_fmt(e['ap'])} ({e['found']}/{e['num_gt']})" for e in groups.values()]
+    row.append(f"{result['fp_per_frame']:.2f}")
+    row += ["-" if e["share"] is None else f"{100 * e['share']:.1f}%" for e in stab.values()]
+    return (
+        "\n".join(
+            [
+                f"Real frames: {result['num_frames']} (centre AP at {REAL_MATCH_M:g} m within {REAL_RANGE_M:g} m, in %)",
+                "",
+                "| " + " | ".join(header) + " |",
+                "|" + "|".join(["---"] * len(header)) + "|",
+                "| " + " | ".join(row) + " |",
+            ]
+        )
+        + "\n"
+    )

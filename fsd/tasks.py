@@ -16,8 +16,19 @@ def run_train(args):
     from fsd.data.sources import SimTrainSource
     from fsd.train import TrainConfig, train
 
+    real_spec = None
     if args.data != "sim":
-        raise SystemExit(f"--data {args.data!r}: only 'sim' training data is supported")
+        kind, plus, real_spec = args.data.partition("+")
+        if kind != "sim" or not plus or not real_spec or real_spec.startswith("sim"):
+            raise SystemExit(
+                f"--data {args.data!r}: expected 'sim' or 'sim+SPLIT' with a real split (e.g. sim+av1-train:DIR)"
+            )
+    real_share = getattr(args, "real_share", 0.5)
+    if not 0.0 < real_share <= 1.0:
+        raise SystemExit(f"--real-share {real_share}: must be in (0, 1]")
+    trans_xy = getattr(args, "trans_xy", 0.0) or 0.0
+    if trans_xy < 0:
+        raise SystemExit(f"--trans-xy {trans_xy}: must be >= 0")
     cfg = PRESETS[args.preset]
     step_offset = 0
     if getattr(args, "init_modules", None) and not getattr(args, "init", None):
@@ -65,19 +76,36 @@ def run_train(args):
         step_offset=step_offset,
         train_only=getattr(args, "train_only", None),
         init_modules=getattr(args, "init_modules", None),
+        keep_checkpoints=getattr(args, "keep_checkpoints", False),
         extra={
             "preset": args.preset,
             "variant": args.variant or cfg.variant,
             "tilt_deg": tilt_deg,
             "street_clutter": clutter,
+            "data": args.data,
+            "real_share": real_share if real_spec else 0.0,
+            "trans_xy": trans_xy,
         },
     )
     from fsd.sim import SimConfig
 
     sim_cfg = replace(SimConfig.training(), street_clutter=clutter)
     source = SimTrainSource(
-        args.num_frames, sim_cfg=sim_cfg, augment=tcfg.augment, tilt_std=math.radians(tilt_deg)
+        args.num_frames,
+        sim_cfg=sim_cfg,
+        augment=tcfg.augment,
+        tilt_std=math.radians(tilt_deg),
+        trans_xy=trans_xy,
     )
+    if real_spec:
+        from fsd.data.readers import load_split
+        from fsd.data.sources import MixedTrainSource
+
+        try:
+            real = load_split(real_spec)
+        except (FileNotFoundError, ValueError) as exc:
+            raise SystemExit(f"--data {args.data!r}: {exc}") from None
+        source = MixedTrainSource(source, real, real_share, augment=tcfg.augment)
     return train(
         cfg,
         source,
@@ -140,9 +168,16 @@ def run_eval(
     batch_size: int = 4,
     variant: str | None = None,
     precision: str | None = None,
+    score_thresh: float | None = None,
+    stability: bool = True,
 ):
     """`fsd eval`: metrics dict and a Markdown table. variant="nogc" skips group correction at inference;
-    precision overrides the checkpoint's inference precision (fp32, bf16, auto)."""
+    precision overrides the checkpoint's inference precision (fp32, bf16, auto).
+
+    On real splits (any spec but sim:...) the result also has "real": fsd.evaluate.evaluate_real's
+    centre-distance AP per class group and false positives per frame at score_thresh (default: the
+    checkpoint's reporting threshold, TestConfig.report_thresh), with the stability block unless
+    stability is False."""
     from fsd.data.sources import eval_frames
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate, format_table
@@ -151,21 +186,42 @@ def run_eval(
     detector = load_detector(checkpoint, device, **overrides)
     if precision is not None:
         set_precision(detector.model, precision)
+        detector.cfg = detector.model.cfg  # the precision reported below is the one that ran
     test_frames = eval_frames(data, frames)
     t0 = time.time()
     preds = predict_frames(detector, test_frames, batch_size)
     result = evaluate(preds, test_frames, detector.class_names)
+    table = format_table(result)
+    if not data.startswith("sim"):
+        from fsd.evaluate import evaluate_real, format_real_table
+        from fsd.evaluate import stability as stability_block
+
+        thresh = report_thresh(detector) if score_thresh is None else score_thresh
+        real = evaluate_real(preds, test_frames, detector.class_names, thresh)
+        if stability:
+            real["stability"] = stability_block(detector.predict, test_frames, preds, thresh)
+        result["real"] = real
+        table = format_real_table(real) + "\n" + table
     result["checkpoint"] = checkpoint
     result["data"] = data
     result["variant"] = detector.cfg.variant
     import torch
 
     from fsd.model.fsd import FSD, resolved_precision
+    from fsd.ops.hardware import machine_info
 
     if isinstance(detector.model, FSD):  # as run on this device: "bf16" or "fp32"
         result["precision"] = resolved_precision(detector.cfg.test.precision, torch.device(device))
+    result["machine"] = machine_info(result.get("precision", "fp32"))
     result["seconds"] = round(time.time() - t0, 1)
-    return result, format_table(result)
+    return result, table
+
+
+def report_thresh(detector) -> float:
+    """The score a detection needs to be reported by default (fsd detect, the service, real-scan FPs):
+    the checkpoint's TestConfig.report_thresh; 0.3 for a model without one (the dense counterpart)."""
+    test = getattr(detector.cfg, "test", None)
+    return float(getattr(test, "report_thresh", 0.3))
 
 
 #: Formats whose files carry no mounting: `fsd detect` estimates it from the cloud unless told not to.
@@ -173,7 +229,7 @@ UNMOUNTED_FORMATS = ("pcd", "npy", "bin")
 
 
 #: File name endings `fsd detect` picks up in a folder (the reader is then inferred per file).
-POINT_SUFFIXES = (".bin", ".pcd", ".npy", ".feather")
+POINT_SUFFIXES = (".bin", ".pcd", ".npy", ".feather", ".ply")
 
 
 def _is_glob(spec: str) -> bool:

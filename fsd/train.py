@@ -54,6 +54,8 @@ class TrainConfig:
     # with init: load only the weights under these comma-separated module paths (e.g. "vfe,encoder,seg_head");
     # every other weight starts fresh (the Table 5 ablation's shared stage 1)
     init_modules: str | None = None
+    # also write step_NNNNNN.pt (weights only, loadable by fsd eval) at every checkpoint
+    keep_checkpoints: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -274,6 +276,9 @@ def train(
                         writer.add_scalar(k, v, step)
             if step % tcfg.ckpt_every == 0 or step == tcfg.steps or step == stop_after:
                 _save_state(last, model, opt, sched, scaler, step, preset_name, tcfg)
+                if tcfg.keep_checkpoints:  # a loadable snapshot per checkpoint, to choose on validation
+                    extra = {"step": step, "total_steps": step + tcfg.step_offset, "train": asdict(tcfg)}
+                    save_checkpoint(out / f"step_{step:06d}.pt", model, preset_name, extra)
         if stop_after is not None and step >= stop_after:
             break
     if rank == 0:

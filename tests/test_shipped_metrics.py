@@ -1,7 +1,16 @@
 """`fsd eval` on the shipped checkpoint reproduces the committed metrics (docs/metrics/*.json).
 
-The smoke file (8 test frames) runs in the default suite; the full 100-frame table is a slow test.
-CPU kernels are not bitwise reproducible across thread counts, so APs may move by a hair: tolerance 0.005.
+Pinned metrics are produced and checked in fp32, so they hold on every x86 CPU: benchmarks/isa_spread.py
+measured the 8 smoke frames identical (max difference 0.0000) on the AMX box with its own AVX512 kernels,
+with ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 and with default/SSE41, each at 1 and 2 threads
+(docs/BENCHMARKS.md). The tolerance of 0.005 leaves room for kernel reorderings of other torch builds.
+
+bf16 is checked for equivalence with fp32, not against committed numbers: on the same 8 frames bf16 moved
+the per-class APs by at most 0.0004 where it is native (AMX), 0.021 under the AVX2 kernels and 0.018 under
+the default ones (both emulated), so BF16_TOLERANCE is 0.04. The vehicle-length buckets are left out of that
+check: the longest holds 3 vehicles, and one box more or less moves it by 0.083.
+
+The smoke file (8 test frames) runs in the default suite; the full table is a slow test.
 """
 
 from __future__ import annotations
@@ -15,29 +24,60 @@ from fsd.tasks import run_eval
 
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "fsd" / "weights" / "cpu.pt"
+SMOKE = ROOT / "docs" / "metrics" / "fsd_sim_test_smoke.json"
+TOLERANCE = 0.005
+BF16_TOLERANCE = 0.04
+
+
+def _aps(result: dict) -> dict[str, float]:
+    out = {}
+    for name, cls in result["classes"].items():
+        for kind in ("ap_3d", "ap_bev"):
+            for thr, value in cls[kind].items():
+                if value is not None:
+                    out[f"{name} {kind}@{thr}"] = value
+        if cls["ap_center"] is not None:
+            out[f"{name} ap_center"] = cls["ap_center"]
+    for bucket, value in result["length_breakdown"].items():
+        if value is not None:
+            out[f"length {bucket}"] = value
+    return out
 
 
 def _check(path: Path) -> None:
     committed = json.loads(path.read_text())
     assert committed["checkpoint"] == "fsd/weights/cpu.pt"
-    # the committed file says which precision produced it ("auto" resolves per machine: bf16 with AMX)
-    result, _ = run_eval(
-        str(WEIGHTS), committed["data"], committed["num_frames"], precision=committed.get("precision", "fp32")
-    )
+    assert committed["precision"] == "fp32", "pinned metrics must be fp32 (bf16 rounds differently per ISA)"
+    result, _ = run_eval(str(WEIGHTS), committed["data"], committed["num_frames"], precision="fp32")
     assert result["num_frames"] == committed["num_frames"]
+    assert result["precision"] == "fp32"
     for name, cls in committed["classes"].items():
-        got = result["classes"][name]
-        assert got["num_gt"] == cls["num_gt"], name
-        for kind in ("ap_3d", "ap_bev"):
-            for thr, value in cls[kind].items():
-                assert got[kind][thr] == pytest.approx(value, abs=0.005), (name, kind, thr)
-        assert got["ap_center"] == pytest.approx(cls["ap_center"], abs=0.005), name
-    for bucket, value in committed["length_breakdown"].items():
-        assert result["length_breakdown"][bucket] == pytest.approx(value, abs=0.005), bucket
+        assert result["classes"][name]["num_gt"] == cls["num_gt"], name
+    got, want = _aps(result), _aps(committed)
+    assert got.keys() == want.keys()
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, abs=TOLERANCE), key
 
 
 def test_shipped_weights_reproduce_smoke_metrics():
-    _check(ROOT / "docs" / "metrics" / "fsd_sim_test_smoke.json")
+    _check(SMOKE)
+
+
+def test_bf16_inference_matches_fp32_within_tolerance():
+    committed = json.loads(SMOKE.read_text())
+    result, _ = run_eval(str(WEIGHTS), committed["data"], committed["num_frames"], precision="bf16")
+    assert result["precision"] == "bf16"
+    got, want = _aps(result), _aps(committed)
+    want = {k: v for k, v in want.items() if not k.startswith("length")}
+    worst = max(want, key=lambda k: abs(got[k] - want[k]))
+    assert abs(got[worst] - want[worst]) <= BF16_TOLERANCE, (worst, got[worst], want[worst])
+
+
+def test_metrics_json_records_the_machine():
+    committed = json.loads(SMOKE.read_text())
+    machine = committed["machine"]
+    for key in ("cpu_model", "cpu_capability", "threads", "torch", "precision"):
+        assert machine[key], key
 
 
 @pytest.mark.slow

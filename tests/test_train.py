@@ -207,3 +207,35 @@ def test_init_modules_loads_only_the_shared_stage_and_trains_the_rest_fresh(tmp_
     plain = CFG.with_variant("plain")
     with pytest.raises(ValueError, match="does not match"):
         train(plain, source, tmp_path / "d", replace(tune, train_only="voxel_head"), progress=False)
+
+
+def test_mixed_source_draws_real_frames_at_its_share_and_keeps_them_labelled():
+    import numpy as np
+
+    from fsd.data.sources import MixedTrainSource
+
+    sim = SimTrainSource(2, SIM, augment=True, db_frames=2)
+    real = [replace(sim.frame(0), name="real/0"), replace(sim.frame(1), name="real/1")]
+    mixed = MixedTrainSource(sim, real, real_share=0.5)
+    draws = [mixed(i % 2, np.random.default_rng([7, i])) for i in range(40)]
+    real_draws = sum(f.name.startswith("real/") for f in draws)
+    assert 10 <= real_draws <= 30  # about half (binomial, fixed generators)
+    assert all(len(f.boxes) >= 1 for f in draws if f.name.startswith("real/"))
+    a = mixed(0, np.random.default_rng([7, 3]))
+    b = mixed(0, np.random.default_rng([7, 3]))
+    np.testing.assert_array_equal(a.points, b.points)  # deterministic per generator
+    only_real = MixedTrainSource(sim, real, real_share=1.0, augment=False)
+    assert {only_real(0, np.random.default_rng(i)).name for i in range(10)} <= {"real/0", "real/1"}
+    with pytest.raises(ValueError, match="real_share"):
+        MixedTrainSource(sim, real, real_share=0.0)
+
+
+def test_train_cli_refuses_a_bad_data_spec(tmp_path):
+    from fsd.cli import main
+
+    for spec in ("kitti:x", "sim+", "sim+sim:test"):
+        with pytest.raises(SystemExit, match="--data"):
+            main(["train", "--preset", "tiny", "--data", spec, "--steps", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["train", "--preset", "tiny", "--data", f"sim+av1-train:{tmp_path}/none", "--steps", "1",
+              "--num-frames", "2", "--out", str(tmp_path)])  # fmt: skip

@@ -18,14 +18,22 @@ class SimTrainSource:
     """
 
     def __init__(
-        self, num_frames: int, sim_cfg=None, augment: bool = True, db_frames: int = 200, tilt_std: float = 0.0
+        self,
+        num_frames: int,
+        sim_cfg=None,
+        augment: bool = True,
+        db_frames: int = 200,
+        tilt_std: float = 0.0,
+        trans_xy: float = 0.0,
     ) -> None:
         from fsd.data.augment import AugmentConfig, GTDatabase
         from fsd.sim import SimConfig, SimDataset
 
         self.dataset = SimDataset("train", num_frames, sim_cfg or SimConfig.training())
         self.cache: dict[int, Frame] = {}
-        self.augment_cfg = AugmentConfig(tilt_std=tilt_std) if augment else None
+        self.augment_cfg = (
+            AugmentConfig(tilt_std=tilt_std, trans_std=(trans_xy, trans_xy, 0.2)) if augment else None
+        )
         self.db = None
         if augment:
             self.db = GTDatabase.build(self.frame(i) for i in range(min(db_frames, num_frames)))
@@ -39,6 +47,38 @@ class SimTrainSource:
         from fsd.data.augment import augment
 
         frame = self.frame(index)
+        if self.augment_cfg is None:
+            return frame
+        return augment(frame, rng, self.augment_cfg, self.db)
+
+
+class MixedTrainSource:
+    """frame_source(index, rng) drawing a real labelled frame with probability real_share, else `sim`'s frame.
+
+    Real frames (any ``load_split`` spec, e.g. ``av1-train:DIR``) get the same flips, rotation, scaling,
+    translation and tilt as simulated ones, and ground-truth sampling from a database of their own objects
+    (real pedestrians pasted into real scans). Their unknown-class boxes (label -1) stay background.
+    """
+
+    def __init__(self, sim, real_frames: list[Frame], real_share: float, augment: bool = True) -> None:
+        from fsd.data.augment import GTDatabase
+
+        if not real_frames:
+            raise ValueError("MixedTrainSource needs at least one real frame")
+        if not 0.0 < real_share <= 1.0:
+            raise ValueError(f"real_share must be in (0, 1], got {real_share}")
+        self.sim = sim
+        self.real = real_frames
+        self.real_share = real_share
+        self.augment_cfg = sim.augment_cfg if augment else None
+        self.db = GTDatabase.build(real_frames) if augment else None
+
+    def __call__(self, index: int, rng: np.random.Generator) -> Frame:
+        from fsd.data.augment import augment
+
+        if rng.random() >= self.real_share:
+            return self.sim(index, rng)
+        frame = self.real[int(rng.integers(len(self.real)))]
         if self.augment_cfg is None:
             return frame
         return augment(frame, rng, self.augment_cfg, self.db)

@@ -29,6 +29,7 @@ from fsd.model.sst import SparseWindowEncoder
 from fsd.model.types import BoxPredictions, FSDOutput, Groups, PointBatch, PointStage, StageOutputs, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev
+from fsd.ops.hardware import cpu_bf16_native
 from fsd.ops.runs import rank_within
 from fsd.ops.segment import broadcast, segment_max, segment_mean
 from fsd.ops.voxelize import voxel_centers, voxelize
@@ -72,9 +73,8 @@ def _native_bf16(kind: str, index: int | None) -> bool:
     if device.type == "cuda":
         with torch.cuda.device(device):
             return torch.cuda.is_bf16_supported()
-    if device.type == "cpu":
-        checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-        return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+    if device.type == "cpu":  # never an emulated path (fsd.ops.hardware.cpu_bf16_native)
+        return cpu_bf16_native()
     return False
 
 

@@ -23,17 +23,22 @@ from fsd.ops.segment import segment_count, segment_mean, unique_ids
 VOXEL_CAP_STEPS = (64, 32, 16, 8, 4, 2, 1)
 
 
-def thin_by_voxel(idx: Tensor, sample: Tensor, voxel: Tensor, first: Tensor, cap: int) -> Tensor:
-    """Foreground candidates idx [P] (sample [P], voxel [P] of each) thinned to at most k per voxel, with k per
-    sample the largest of VOXEL_CAP_STEPS whose survivors fit the cap (else 1). Points are ranked inside their
-    voxel by a fixed hash of their index within the sample (first [S]: each sample's first point index), so a
-    frame keeps the same points alone or in a batch. Returns the kept candidates, in their order."""
+def thin_by_voxel(
+    idx: Tensor, sample: Tensor, voxel: Tensor, first: Tensor, cap: int, fixed_k: int = 0
+) -> Tensor:
+    """Foreground candidates idx [P] (sample [P], voxel [P] of each) thinned to at most k per voxel: k = fixed_k
+    when it is > 0, else k per sample the largest of VOXEL_CAP_STEPS whose survivors fit the cap (else 1).
+    Points are ranked inside their voxel by a fixed hash of their index within the sample (first [S]: each
+    sample's first point index), so a frame keeps the same points alone or in a batch. Returns the kept
+    candidates, in their order."""
     # rank inside the voxel by hash: one sort of the unique int64 key (voxel, hash); voxel ids are < 2^31
     order = torch.argsort(voxel * (1 << 32) + spread_order(idx - first[sample]))  # [P]
     _, counts = torch.unique_consecutive(voxel[order], return_counts=True)  # [U] points per voxel
     starts = torch.cumsum(counts, 0) - counts  # [U]
     rank = torch.empty_like(order)
     rank[order] = torch.arange(len(order), device=idx.device) - torch.repeat_interleave(starts, counts)  # [P]
+    if fixed_k > 0:
+        return idx[rank < fixed_k]
     voxel_sample = sample[order[starts]]  # [U]
     num_samples = len(first)
     k = torch.ones(num_samples, dtype=torch.long, device=idx.device)  # [S]
@@ -68,11 +73,11 @@ def foreground_mask(
             buffer = cfg.buffer * max(0.0, 1.0 - (step - cfg.warmup_steps) / cfg.buffer_steps)
         idx = torch.nonzero(scores > cfg.score_thresh[cls] + buffer).flatten()
     cap = cfg.max_fg_per_class
-    if len(idx) > cap and cfg.fg_cap == "voxel":
+    if cfg.fg_cap == "voxel" and (len(idx) > cap or cfg.fg_voxel_k > 0):
         if point_voxel is None:
             raise ValueError('fg_cap "voxel" needs the points\' voxel ids')
         first = sample_first if sample_first is not None else first_index_per_sample(batch_idx)
-        idx = thin_by_voxel(idx, batch_idx[idx], point_voxel[idx], first, cap)
+        idx = thin_by_voxel(idx, batch_idx[idx], point_voxel[idx], first, cap, cfg.fg_voxel_k)
     if len(idx) > cap:
         # the `cap` highest scores of each sample: one top-k per sample over its own candidates (in index
         # order), so a frame keeps the same points alone or in a batch; cheaper than ranking every candidate

@@ -32,7 +32,7 @@ def test_infer_format_from_names(tmp_path):
     ]
     with pytest.raises(ValueError, match="cannot tell the point format of .*a.las"):
         infer_format(tmp_path / "a.las")
-    assert set(FORMATS) == {"kitti", "av2", "nuscenes", "pcd", "npy", "bin"}
+    assert set(FORMATS) == {"kitti", "av2", "av1", "nuscenes", "pcd", "npy", "bin"}
 
 
 def test_read_frame_dispatches_to_dataset_readers(real_dir, points_in_boxes):

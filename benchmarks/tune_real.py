@@ -1,0 +1,137 @@
+"""Inference settings of a checkpoint judged on a REAL validation split (default: the AV1 log's last third).
+
+    .venv/bin/python benchmarks/tune_real.py --checkpoint fsd/weights/cpu.pt \
+        --data av1-val:../shared/data/real/argoverse1 [--json out.json] [--write OUT.pt --pick NAME]
+
+Each candidate overrides the grouping (foreground thresholds, the per-voxel foreground cap, the frame caps)
+and is scored with fsd.evaluate.evaluate_real (centre AP per class group, false positives per frame at each
+--report score) and its stability block, plus the mean model time per frame. One row per candidate. With
+--write, the checkpoint is saved with the --pick candidate's settings and --report-thresh as its reporting
+threshold (TestConfig.report_thresh); the weights are untouched. Choose on validation only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+
+import torch
+
+
+def candidates(base) -> dict[str, dict]:
+    """name -> grouping overrides (key "flat_block": the encoder's). "local": a fixed points-per-voxel cap and
+    no binding frame caps; "window": attention groups cut per window (encoder.flat_block 1)."""
+    g = base.grouping
+    local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
+    official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
+    return {
+        "shipped": {},
+        "local k8": local,
+        "local k4": {**local, "fg_voxel_k": 4},
+        "local k8 thr<=0.5": {**local, "score_thresh": official},
+        "local k8 thr x0.85": {**local, "score_thresh": tuple(t * 0.85 for t in g.score_thresh)},
+        "local k8 thr x1.1": {**local, "score_thresh": tuple(min(0.95, t * 1.1) for t in g.score_thresh)},
+        "window": {"flat_block": 1},
+        "window local k8": {**local, "flat_block": 1},
+    }
+
+
+def with_settings(base, settings: dict):
+    """base with a candidate's overrides applied."""
+    settings = dict(settings)
+    cfg = base
+    if "flat_block" in settings:
+        cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=settings.pop("flat_block")))
+    return replace(cfg, grouping=replace(cfg.grouping, **settings))
+
+
+def apply(model, cfg) -> None:
+    """Set a loaded model's config, the encoder's own copy included."""
+    model.cfg = cfg
+    model.encoder.cfg = cfg.encoder
+
+
+def main(argv: list[str] | None = None) -> int:
+    from fsd.data.sources import eval_frames
+    from fsd.detector import load_detector
+    from fsd.evaluate import evaluate_real, stability
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default="fsd/weights/cpu.pt")
+    ap.add_argument("--data", default="av1-val:../shared/data/real/argoverse1")
+    ap.add_argument("--only", default=None, help="comma list of candidate names to run")
+    ap.add_argument("--report", default="0.3,0.4,0.5", help="comma list of reporting scores to count FPs at")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--no-stability", action="store_true")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--write", default=None, help="save the checkpoint with --pick's settings here")
+    ap.add_argument("--pick", default=None, help="candidate written by --write")
+    ap.add_argument(
+        "--report-thresh", type=float, default=None, help="TestConfig.report_thresh written by --write"
+    )
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    detector = load_detector(args.checkpoint)
+    base = detector.model.cfg
+    frames = eval_frames(args.data)
+    reports = [float(s) for s in args.report.split(",")]
+    cands = candidates(base)
+    if args.write:
+        if args.pick not in cands or args.report_thresh is None:
+            raise SystemExit(f"--write needs --pick (one of {list(cands)}) and --report-thresh")
+        from fsd.detector import save_checkpoint
+
+        cfg = with_settings(base, cands[args.pick])
+        cfg = replace(cfg, test=replace(cfg.test, report_thresh=args.report_thresh))
+        apply(detector.model, cfg)
+        ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+        extra = {k: v for k, v in ckpt.items() if k not in ("model", "config", "preset", "version")}
+        save_checkpoint(args.write, detector.model, ckpt.get("preset", "cpu"), extra)
+        print(f"wrote {args.write}: {args.pick}, report_thresh {args.report_thresh}")
+        return 0
+    names = list(cands) if args.only is None else args.only.split(",")
+    rows = []
+    head = ["candidate", "vehicle AP", "ped AP", "cyc AP"] + [f"FP@{r:g}" for r in reports]
+    head += ["kept lift", "kept 4cm", "kept 4.8m", "ms/frame"]
+    print(f"{args.data}: {len(frames)} frames, {args.checkpoint}\n")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for name in names:
+        apply(detector.model, with_settings(base, cands[name]))
+        t0 = time.perf_counter()
+        preds = [detector.predict([f.points])[0] for f in frames]
+        ms = (time.perf_counter() - t0) * 1000 / max(1, len(frames))
+        real = {r: evaluate_real(preds, frames, detector.class_names, r) for r in reports}
+        first = real[reports[0]]
+        stab = {} if args.no_stability else stability(detector.predict, frames, preds, reports[0])
+        row = {
+            "candidate": name,
+            "settings": cands[name],
+            "ms_per_frame": ms,
+            "real": real,
+            "stability": stab,
+        }
+        rows.append(row)
+        cells = [name] + [
+            "-" if first["groups"][g]["ap"] is None else f"{100 * first['groups'][g]['ap']:.1f}"
+            for g in ("vehicle", "pedestrian", "cyclist")
+        ]
+        cells += [f"{real[r]['fp_per_frame']:.2f}" for r in reports]
+        cells += [
+            f"{100 * stab[k]['share']:.1f}%" if stab else "-" for k in ("lift_1cm", "shift_4cm", "shift_4.8m")
+        ]
+        cells.append(f"{ms:.0f}")
+        print("| " + " | ".join(cells) + " |", flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(
+                {"data": args.data, "checkpoint": args.checkpoint, "rows": rows}, fh, indent=2, default=float
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
