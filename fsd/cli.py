@@ -143,9 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--device", default="cpu")
     de.add_argument(
         "--score-thresh",
-        default="0",
+        default=None,
         help="minimum score: one value (0.3), one per class in class order (0.4,0.3,0.3,0.3,0.3) or "
-        "class:value pairs (car:0.4,pedestrian:0.3; others 0, or a bare default: 0.2,car:0.4)",
+        "class:value pairs (car:0.4,pedestrian:0.3; others 0, or a bare default: 0.2,car:0.4); "
+        "default: the checkpoint's reporting threshold (0 shows every box)",
     )
     de.add_argument("--json", action="store_true", help="print JSON instead of a table")
     de.add_argument("--json-dir", default=None, help="also write <stem>.json per input file into this folder")

@@ -220,8 +220,12 @@ def run_eval(
 def report_thresh(detector) -> float:
     """The score a detection needs to be reported by default (fsd detect, the service, real-scan FPs):
     the checkpoint's TestConfig.report_thresh; 0.3 for a model without one (the dense counterpart)."""
-    test = getattr(detector.cfg, "test", None)
-    return float(getattr(test, "report_thresh", 0.3))
+    test = getattr(getattr(detector, "cfg", None), "test", None)
+    return float(getattr(test, "report_thresh", DEFAULT_REPORT_THRESH))
+
+
+#: The reporting threshold of a model whose config has none (the dense counterpart, older checkpoints).
+DEFAULT_REPORT_THRESH = 0.3
 
 
 #: Formats whose files carry no mounting: `fsd detect` estimates it from the cloud unless told not to.
@@ -304,7 +308,13 @@ def detect_files(args, emit) -> int:
     png = getattr(args, "png", None)
     json_dir = getattr(args, "json_dir", None)
     detector = load_detector(args.checkpoint, args.device)
-    thresholds = score_thresholds(args.score_thresh, detector.class_names)
+    spec = getattr(args, "score_thresh", None)
+    thresholds = score_thresholds(report_thresh(detector) if spec is None else spec, detector.class_names)
+    args.score_note = (
+        f"score >= {report_thresh(detector):g}, the checkpoint's default (--score-thresh to change)"
+        if spec is None
+        else f"score >= {spec} (--score-thresh)"
+    )
     failed = 0
     for path, stem in zip(files, stems, strict=True):
         png_path = (Path(png) / f"{stem}.png" if many else Path(png)) if png else None
@@ -357,9 +367,11 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
         for name, s, b in zip(in_file.names, in_file.scores, in_file.boxes, strict=True)
     ]
     doc: dict[str, object] = {"input": str(path), "model": detector.source, "detections": rows}
+    doc["score_thresh"] = dict(zip(detector.class_names, (float(t) for t in thresholds), strict=True))
     if mount is not None:
         doc["mount"] = mount_json(mount)
-    lines = [f"{len(rows)} detections from {path} ({detector.source})"]
+    note = getattr(args, "score_note", None)
+    lines = [f"{len(rows)} detections from {path} ({detector.source})" + (f", {note}" if note else "")]
     if mount is not None:
         lines.append(mount.summary())
     lines += [

@@ -498,6 +498,11 @@ class Worker:
             self.monitor.model = model_info(self._predictor.detector)
             try:
                 self._score_thresh = self.settings.score_thresholds(self._predictor.class_names)
+                if self._score_thresh is None:  # the checkpoint's reporting threshold, for every class
+                    from fsd.tasks import report_thresh
+
+                    default = report_thresh(self._predictor.detector)
+                    self._score_thresh = (default,) * len(self._predictor.class_names)
             except ValueError as exc:
                 raise StartupError(f"--score-thresh / FSD_SCORE_THRESH: {exc}") from None
             self._outbox.put(("health", None))

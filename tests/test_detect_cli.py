@@ -101,7 +101,12 @@ def test_glob_and_threshold_forms(stub, scans, thresh, labels):
 
 def test_one_file_keeps_the_indented_document_and_bad_threshold_is_an_error(stub, scans):
     rc, out = _run(["detect", "--input", str(scans / "a.npy"), "--json", "--no-calibrate"])
-    assert rc == 0 and out.startswith("{\n") and len(json.loads(out)["detections"]) == 4
+    doc = json.loads(out)
+    # no --score-thresh: the checkpoint's reporting threshold (0.3 for a model without one) drops the 0.05 box
+    assert rc == 0 and out.startswith("{\n") and len(doc["detections"]) == 3
+    assert doc["score_thresh"] == {name: 0.3 for name in doc["score_thresh"]}
+    rc, text = _run(["detect", "--input", str(scans / "a.npy"), "--no-calibrate"])
+    assert "3 detections" in text and "score >= 0.3, the checkpoint's default" in text
     with pytest.raises(ValueError, match="'van': no such class"):
         _run(["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--score-thresh", "van:0.3"])
 
@@ -112,7 +117,7 @@ def test_png_folder_and_extent(stub, scans, tmp_path):
 
     rc, out = _run(["detect", "--input", str(scans / "a.npy"), str(scans / "b.npy"), "--no-calibrate",
                     "--png", str(tmp_path / "png"), "--extent", "15"])  # fmt: skip
-    assert rc == 0 and out.count("4 detections from") == 2
+    assert rc == 0 and out.count("3 detections from") == 2  # the default threshold drops the 0.05 box
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["a.png", "b.png"]
     rc, _ = _run(
         ["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--png", str(tmp_path / "w.png")]

@@ -194,7 +194,8 @@ def test_shipped_detector_on_raw_kitti_with_the_estimate_matches_the_configured_
     lift (tests/data/test_calibrate_detect.py); the counts are printed.
     """
     sensors = json.dumps([{"sensor_id": "kcfg", "z_offset": 1.73}])
-    w = start_worker("cpu", tmp_path, "--sensors", sensors, worker_id="ship")
+    # every box (--score-thresh 0, not the reporting threshold): the counts compared are those of all boxes
+    w = start_worker("cpu", tmp_path, "--sensors", sensors, "--score-thresh", "0", worker_id="ship")
     try:
         session = session_to(w.endpoint)
         out = Outputs(session)
