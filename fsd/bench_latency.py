@@ -84,6 +84,18 @@ def run_latency(args) -> dict:
                 totals.append(dt)
                 stages.append({k[3:]: v for k, v in out.stats.items() if k.startswith("ms_")})
                 stats = {k: v for k, v in out.stats.items() if not k.startswith("ms_")}
+    profile = None
+    if getattr(args, "profile", 0):
+        from torch.profiler import ProfilerActivity
+        from torch.profiler import profile as torch_profile
+
+        activities = [ProfilerActivity.CPU] + (
+            [ProfilerActivity.CUDA] if args.device.startswith("cuda") else []
+        )
+        with torch.inference_mode(), torch_profile(activities=activities) as prof:
+            for _ in range(3):
+                model(batch)
+        profile = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profile)
     names = list(stages[0])
     median = {
         "total": float(np.median(totals)),
@@ -119,4 +131,5 @@ def run_latency(args) -> dict:
         "peak_mem_note": "CPU: process peak RSS (includes the loaded input and Python); CUDA: max allocated",
         "rss_before_mb": round(rss_before, 1),
         "machine": machine_info(_precision_used(model, args.device)),
+        **({"profile_3_forwards": profile} if profile is not None else {}),
     }

@@ -176,6 +176,13 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--json", default=None)
     la.add_argument("--saturate", action="store_true", help="thresholds at 0: measure the cost at the caps")
     la.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="ROWS",
+        help="also run torch.profiler over 3 forwards and keep its top ROWS operators by self CPU time",
+    )
+    la.add_argument(
         "--precision",
         choices=["fp32", "bf16", "auto"],
         default=None,

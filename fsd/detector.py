@@ -60,11 +60,12 @@ def split_output(out: FSDOutput, batch_size: int, class_names: tuple[str, ...]) 
 class Detector:
     """A ready, eval-mode FSD with numpy in and `Detections` out.
 
-    On a CPU with several torch threads, a batch of clouds is run as `lanes` concurrent sub-batches, each with
-    an equal share of the threads (sample parallelism): the model's work is per point, and most of its kernels
-    are too small to keep several threads busy, so whole clouds in parallel use the cores better than the
-    threads of one kernel. Every cloud gets the same detections as alone (the model is batch-invariant).
-    lanes=None picks min(clouds, threads) on CPU and 1 elsewhere; lanes=1 turns it off.
+        On a CPU with several torch threads, a batch of clouds is run as `lanes` concurrent sub-batches, each with
+        an equal share of the threads (sample parallelism): the model's work is per point, and most of its kernels
+        are too small to keep several threads busy, so whole clouds in parallel use the cores better than the
+        threads of one kernel. Every cloud gets the same detections as alone: on CPU each cloud has its own forward
+    (see _predict_batch), so its boxes do not depend on the batch, the lanes or the thread count.
+        lanes=None picks min(clouds, threads) on CPU and 1 elsewhere; lanes=1 turns it off.
     """
 
     def __init__(
@@ -124,6 +125,12 @@ class Detector:
 
     @torch.inference_mode()
     def _predict_batch(self, clouds: list[np.ndarray]) -> list[Detections]:
+        if torch.device(self.device).type == "cpu" and len(clouds) > 1:
+            # one forward per cloud on CPU: a batched forward runs its matmuls over more rows, which rounds a
+            # few features differently, and the thresholds downstream turn that into other boxes (measured:
+            # 15 of 40 simulated frames changed when batched by 2). Per cloud, a frame gets the same boxes at
+            # any batch size, lane count and thread count; the lanes above keep the cores busy instead.
+            return [det for cloud in clouds for det in self._predict_batch([cloud])]
         batch = make_batch(clouds, self.cfg.in_channels, self.device)
         return split_output(self.model(batch), len(clouds), self.class_names)
 

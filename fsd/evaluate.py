@@ -486,8 +486,36 @@ def kept_boxes(a: Detections, b: Detections, score_thresh: float) -> tuple[int, 
     return int((dist <= STABILITY_KEEP_M).sum()), len(boxes_a)
 
 
+def lost_reasons(a: Detections, b: Detections, score_thresh: float) -> dict[str, int]:
+    """Why confident boxes of a have no confident box of b within STABILITY_KEEP_M: "below_score" (b has a
+    box there, under score_thresh), "moved" (b's nearest box of any score is STABILITY_KEEP_M to 1 m away)
+    or "vanished" (none within 1 m)."""
+    conf_a = np.asarray(a.scores) >= score_thresh
+    boxes_a = np.asarray(a.boxes)[conf_a]
+    out = {"below_score": 0, "moved": 0, "vanished": 0}
+    if len(boxes_a) == 0:
+        return out
+    boxes_b, scores_b = np.asarray(b.boxes), np.asarray(b.scores)
+    if len(boxes_b) == 0:
+        out["vanished"] = len(boxes_a)
+        return out
+    dist = np.linalg.norm(boxes_a[:, None, :3] - boxes_b[None, :, :3], axis=2)  # [A, B]
+    confident = scores_b >= score_thresh
+    for row in dist:
+        if confident.any() and row[confident].min() <= STABILITY_KEEP_M:
+            continue
+        if row.min() <= STABILITY_KEEP_M:
+            out["below_score"] += 1
+        elif row.min() <= 1.0:
+            out["moved"] += 1
+        else:
+            out["vanished"] += 1
+    return out
+
+
 def stability(predict, frames: Sequence[Frame], base: Sequence[Detections], score_thresh: float) -> dict:
-    """Share of confident boxes kept after each STABILITY_MOTIONS change of the cloud.
+    """Share of confident boxes kept after each STABILITY_MOTIONS change of the cloud, and why the others
+    were lost (lost_reasons, summed over frames).
 
     predict: a list of point arrays -> a list of Detections (a Detector's predict); base: its output on the
     unchanged frames. Each moved cloud's boxes are moved back before they are compared.
@@ -495,6 +523,7 @@ def stability(predict, frames: Sequence[Frame], base: Sequence[Detections], scor
     out: dict[str, dict] = {}
     for name, (dx, dy, dz) in STABILITY_MOTIONS.items():
         kept, total, worst = 0, 0, 1.0
+        lost = {"below_score": 0, "moved": 0, "vanished": 0}
         for frame, ref in zip(frames, base, strict=True):
             pts = np.array(frame.points, copy=True)
             pts[:, :3] += np.asarray((dx, dy, dz), pts.dtype)
@@ -508,11 +537,14 @@ def stability(predict, frames: Sequence[Frame], base: Sequence[Detections], scor
             kept, total = kept + k, total + n
             if n:
                 worst = min(worst, k / n)
+            for reason, count in lost_reasons(ref, back, score_thresh).items():
+                lost[reason] += count
         out[name] = {
             "kept": kept,
             "boxes": total,
             "share": kept / total if total else None,
             "worst_frame": worst,
+            "lost": lost,
         }
     return out
 

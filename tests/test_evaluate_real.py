@@ -92,4 +92,13 @@ def test_stability_block_tells_an_equivariant_predictor_from_a_gridded_one():
     assert all(entry["share"] == 1.0 for entry in steady.values())
     jumpy = stability(gridded, frames, gridded([f.points for f in frames]), 0.3)
     assert jumpy["shift_4.8m"]["share"] == 0.0
+    assert jumpy["shift_4.8m"]["lost"] == {"below_score": 0, "moved": 0, "vanished": 3}  # 1.2 m off
     assert jumpy["lift_1cm"]["share"] == 1.0
+
+
+def test_lost_reasons_tell_a_score_drop_from_a_move_and_a_vanished_box():
+    from fsd.evaluate import lost_reasons
+
+    a = _det([_box(10, 0), _box(20, 0), _box(30, 0), _box(40, 0)], [0.9, 0.9, 0.9, 0.9], [CAR] * 4)
+    b = _det([_box(10.05, 0), _box(20.1, 0), _box(30.5, 0)], [0.9, 0.2, 0.9], [CAR] * 3)
+    assert lost_reasons(a, b, 0.3) == {"below_score": 1, "moved": 1, "vanished": 1}

@@ -57,3 +57,29 @@ def test_lanes_are_validated_and_capped(two_threads):
     det = _detector(8)
     assert det.lanes_for(5) == 2  # never more lanes than threads
     assert det.predict([]) == []
+
+
+def test_shipped_detector_gives_a_cloud_the_same_boxes_at_any_batch_lane_or_thread_count():
+    """On CPU each cloud gets its own forward: batched matmuls round differently, and the shipped model's
+    thresholds turned that into other boxes in 15 of 40 simulated frames before (docs/BENCHMARKS.md)."""
+    from fsd.detector import load_detector
+    from fsd.sim import SimConfig, SimDataset
+
+    clouds = [SimDataset("test", 4, SimConfig.training())[i].points for i in range(4)]
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        det = load_detector("cpu")
+        det.lanes = 1
+        alone = [det.predict([c])[0] for c in clouds]
+        batched = det.predict(clouds)
+        torch.set_num_threads(2)
+        det.lanes = None
+        laned = det.predict(clouds)
+    finally:
+        torch.set_num_threads(before)
+    for a, b, c in zip(alone, batched, laned, strict=True):
+        assert len(a.boxes) == len(b.boxes) == len(c.boxes) > 0
+        np.testing.assert_array_equal(a.boxes, b.boxes)  # same thread count: bit for bit
+        np.testing.assert_allclose(a.boxes, c.boxes, atol=1e-4)
+        np.testing.assert_array_equal(a.labels, c.labels)
