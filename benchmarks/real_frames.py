@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         "| set | frames | checkpoint | vehicle AP | pedestrian AP | cyclist AP | FP/frame (score) | kept 1 cm lift | kept 4 cm shift | kept 4.8 m shift |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    report = {"machine": machine_info(), "sets": {}}
+    report: dict[str, Any] = {"machine": machine_info(), "sets": {}}
     for ckpt in args.checkpoint.split(","):
         detector = load_detector(ckpt)
         for name, frames in sets:
