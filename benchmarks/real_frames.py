@@ -40,7 +40,7 @@ def load_sets(names: list[str]):
     from fsd.data.readers import load_split
 
     out = []
-    for name in names:
+    for name in filter(None, names):
         spec = SETS[name].format(real=REAL)
         try:
             out.append((name, load_split(spec)))

@@ -1,0 +1,58 @@
+"""benchmarks/real_frames.py and benchmarks/sim_vs_real.py: their numbers come from the real evaluation code."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.real_frames import score_set  # noqa: E402
+from benchmarks.sim_vs_real import frame_stats  # noqa: E402
+from benchmarks.sim_vs_real import main as sim_vs_real_main  # noqa: E402
+from fsd.structures import CLASS_NAMES, Frame  # noqa: E402
+
+
+def _frame():
+    rng = np.random.default_rng(0)
+    pts = np.concatenate(
+        [rng.uniform(-30, 30, (1000, 2)), rng.uniform(0, 3, (1000, 1)), np.zeros((1000, 1))], 1
+    )
+    boxes = np.array([[20, 0, 0.8, 4, 2, 1.6, 0], [0, 18, 0.9, 0.6, 0.6, 1.8, 0], [60, 0, 0.8, 4, 2, 1.6, 0]])
+    labels = np.array([CLASS_NAMES.index("car"), CLASS_NAMES.index("pedestrian"), CLASS_NAMES.index("car")])
+    return Frame(pts.astype(np.float32), boxes.astype(np.float32), labels, "sim/0", np.array([120, 40, 9]))
+
+
+def test_frame_stats_counts_what_it_says():
+    s = frame_stats([_frame()])
+    assert s["points_per_frame"] == 1000
+    assert s["share_above_2m"] == pytest.approx(1 / 3, abs=0.05)
+    assert (s["vehicle_points_15_25m"], s["vehicles_15_25m"]) == (120, 1)  # the 60 m car is outside 15-25 m
+    assert (s["pedestrian_points_15_25m"], s["pedestrians_15_25m"]) == (40, 1)
+
+
+def test_score_set_runs_the_real_evaluation_with_the_stability_block():
+    from fsd.detector import load_detector
+    from fsd.sim import SimConfig, SimDataset
+
+    frames = [SimDataset("test", 1, SimConfig.training())[0]]
+    result = score_set(load_detector("cpu"), frames, 0.3)
+    assert result["num_frames"] == 1 and result["groups"]["vehicle"]["num_gt"] > 0
+    assert result["groups"]["vehicle"]["ap"] > 0.3  # the shipped model finds simulated cars
+    assert set(result["stability"]) == {"lift_1cm", "shift_4cm", "shift_4.8m"}
+
+
+def test_sim_vs_real_prints_a_row_per_source(capsys, tmp_path):
+    assert (
+        sim_vs_real_main(
+            ["--sim-frames", "1", "--presets", "training", "--sets", "", "--json", str(tmp_path / "s.json")]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "| sim training | 1 |" in out
+    assert (tmp_path / "s.json").exists()
