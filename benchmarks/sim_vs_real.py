@@ -23,8 +23,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from benchmarks.real_frames import SETS, load_sets  # noqa: E402
+from real_frames import SETS, load_sets  # noqa: E402
+
 from fsd.structures import CLASS_NAMES, VEHICLE_CLASSES, Frame  # noqa: E402
 
 VEHICLE_IDS = [CLASS_NAMES.index(c) for c in VEHICLE_CLASSES]
