@@ -1,6 +1,6 @@
 """Wire messages of the FSD detection service, version 1: clouds in; detections, latency, health, errors out.
 
-Conventions (DESIGN.md §3): right-handed frame, x forward, y left, z up; metres, radians, nanoseconds.
+Conventions (docs/ARCHITECTURE.md §3): right-handed frame, x forward, y left, z up; metres, radians, nanoseconds.
 Boxes are ``(x, y, z, l, w, h, yaw)`` with ``(x, y, z)`` the gravity centre, ``l`` along the heading and yaw
 counter-clockwise from +x in [-pi, pi). Every output echoes the header of the cloud it came from
 (``sensor_id``, ``frame_id``, ``stamp_ns``, ``seq``) and reports boxes in that cloud's own frame.
@@ -21,7 +21,7 @@ SENSOR_ID_PATTERN = r"^[A-Za-z0-9_.\-]+$"
 #: Largest stamp_ns: int64 nanoseconds since the epoch (the year 2262), what ROS 2 and most clocks can hold.
 MAX_STAMP_NS = 2**63 - 1
 
-#: Lifecycle of a worker (DESIGN.md house rule 10).
+#: Lifecycle of a worker (docs/ARCHITECTURE.md §4.4).
 WorkerState = Literal["starting", "ready", "draining", "stopped"]
 
 #: How a worker decides which sensors it serves: shared among live workers, or a fixed list / key.

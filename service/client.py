@@ -8,7 +8,7 @@ Imports zenoh, pydantic and ``schemas`` only (never torch or ``fsd``), so a cons
         for det in client.iter(timeout_s=5.0):  # ends after 5 s without a message
             print(det.sensor_id, det.seq, [(b.label, round(b.score, 2)) for b in det.boxes])
 
-The zenoh callback only appends the raw payload to a bounded queue (house rule 9: it never blocks);
+The zenoh callback only appends the raw payload to a bounded queue (docs/ARCHITECTURE.md §4.1: it never blocks);
 when the consumer falls behind, the oldest message is dropped (latest wins, as in the worker's inbox)
 and counted in ``dropped``. JSON decoding and validation run in the consumer's thread; a payload that
 is not a valid DetectionsV1 is skipped and counted in ``invalid`` (``last_invalid`` says why).

@@ -1,4 +1,4 @@
-"""The one bridge between ``fsd`` results and ``schemas`` messages (DESIGN.md §2 boundaries)."""
+"""The one bridge between ``fsd`` results and ``schemas`` messages (docs/ARCHITECTURE.md §2 boundaries)."""
 
 from __future__ import annotations
 

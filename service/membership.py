@@ -9,7 +9,7 @@ the survivor that ranks second for it); a joining member takes only the sensors 
 A static worker (explicit sensor list, or every sensor of its input key) ignores membership for ownership
 and does not join the dynamic pool: dynamic workers never hand it sensors it would not serve.
 
-The liveliness callbacks only update an immutable member set under a short lock (DESIGN.md house rule 9:
+The liveliness callbacks only update an immutable member set under a short lock (docs/ARCHITECTURE.md §4.1:
 they never block and never call zenoh); the cloud callback reads it lock-free.
 """
 

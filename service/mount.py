@@ -7,7 +7,7 @@ window is full), then one cloud per ``calibrate_period_s`` to notice a sensor th
 estimate is applied; any other status (pending, unstable, no ground, ...) is reported, and the sensor keeps
 the transform of its last ok estimate ("held") or, before its first ok estimate, the identity. A new ok
 estimate replaces the held one. With ``calibrate`` off such a sensor uses the identity. Runs on the
-predictor thread only (DESIGN.md house rule 9); not thread-safe.
+predictor thread only (docs/ARCHITECTURE.md §4.1); not thread-safe.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """ROS 2 message layer over rmw_zenoh: key expressions, CDR PointCloud2 in, vision_msgs Detection3DArray out.
 
-Pure functions, no zenoh session: the worker owns the transport (DESIGN.md house rule 9) and calls these.
+Pure functions, no zenoh session: the worker owns the transport (docs/ARCHITECTURE.md §4.1) and calls these.
 Everything here was checked against rmw_zenoh's sources and the rosbags package; docs/ROS2.md says which
 facts are checked and which are not.
 

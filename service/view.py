@@ -14,9 +14,10 @@
 Channels of a sensor are created (and advertised) when its first message arrives. ``record`` writes the
 same channels to an MCAP file (``foxglove.open_mcap`` on the same context).
 
-House rule 9: the zenoh callbacks only store the payload bytes and notify; a dispatcher thread decodes
-and logs to Foxglove. Clouds are latest-wins per sensor (a viewer wants the newest sweep), the small
-messages go through a bounded queue; whatever is replaced or pushed out is counted in ``stats``.
+Zenoh is an edge (docs/ARCHITECTURE.md §4.1): the zenoh callbacks only store the payload bytes and
+notify; a dispatcher thread decodes and logs to Foxglove. Clouds are latest-wins per sensor (a viewer wants
+the newest sweep), the small messages go through a bounded queue; whatever is replaced or pushed out is
+counted in ``stats``.
 Requires ``foxglove-sdk`` (a dependency of the project); it imports no torch.
 """
 

@@ -1,6 +1,6 @@
 """Detection worker: zenoh clouds in, micro-batched FSD inference, detections / latency / health / errors out.
 
-Threads (DESIGN.md house rule 9: zenoh is an edge):
+Threads (docs/ARCHITECTURE.md §4.1: zenoh is an edge):
 
 - zenoh's subscriber thread runs ``_on_cloud``: skip (undecoded, counted ``not_owned``) a cloud of a
   sensor another worker owns (service.membership), else copy the payload, decode and validate it (bounded,

@@ -1,4 +1,4 @@
-"""Import boundaries of DESIGN.md §2: schemas is a leaf; fsd imports neither service nor schemas."""
+"""Import boundaries of docs/ARCHITECTURE.md §2: schemas is a leaf; fsd imports neither service nor schemas."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Sensor mounting from the data: ground plane (height, roll, pitch) and intensity scale of a LiDAR.
 
-The model works in the canonical frame of DESIGN.md Sec. 3 (ground at z = 0 below the sensor, level,
+The model works in the canonical frame of docs/ARCHITECTURE.md Sec. 3 (ground at z = 0 below the sensor, level,
 intensity in [0, 1]). A sensor of unknown mounting is brought there by an estimate from its own clouds:
 
 1. a low-percentile height map: the lowest point of every 1 m cell of a near ring (3-15 m);

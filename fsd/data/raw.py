@@ -1,6 +1,6 @@
 """Plain point files (.npy, .bin) and the helpers every reader shares: canonical frame, intensity, pickles.
 
-Every reader moves points and boxes from the file's frame into the canonical frame of DESIGN.md Sec. 3
+Every reader moves points and boxes from the file's frame into the canonical frame of docs/ARCHITECTURE.md Sec. 3
 (x forward, y left, z up, ground at z = 0 below the sensor) with one 4 x 4 transform,
 ``canonical_from_sensor``, and keeps that transform in the returned ``Frame`` so detections can be
 reported back in the file's frame with ``Detections.transformed(frame.sensor_from_canonical)``.
