@@ -14,7 +14,7 @@
 # !!! passwords inside deploy/zenoh/client-*.json5). Replace them before exposing the router.
 #
 # CI validates this file with `docker-compose -f deploy/docker-compose.yml config` and runs the same
-# topology as processes (tests/deploy/test_topology.py).
+# topology as processes (tests/deploy/test_deploy_topology.py).
 
 x-fsd-build: &fsd-build
   context: ..

@@ -48,9 +48,9 @@ def run_latency(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.input:
-        from fsd.data.readers import read_frame
+        from fsd.tasks import read_input
 
-        cloud, source = read_frame(args.input, args.format).points, str(args.input)
+        cloud, source = read_input(args.input, args.format).points, str(args.input)
     else:
         cloud, source = default_cloud()
     model, preset, weights = load_model(args.checkpoint or args.preset, args.device)

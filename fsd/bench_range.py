@@ -77,7 +77,10 @@ class BenchInput:
 
 # ------------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fsd bench range", description=__doc__.splitlines()[0])
+    from fsd.cli import DEVICE_HELP
+    from fsd.errors import Parser
+
+    p = Parser(prog="fsd bench range", description=__doc__.splitlines()[0])
     p.add_argument("--ranges", default="50,75,100,150,200", help="perception ranges R (|x|,|y| <= R), metres")
     p.add_argument(
         "--input", default=None, help="point file (default: the AV2 sweep in ../shared when present)"
@@ -91,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-real", action="store_true", help="skip the real sweep (simulated scenes only)")
     p.add_argument("--runs", type=int, default=3, help="timed forwards per (model, range)")
     p.add_argument("--warmup", type=int, default=1, help="untimed forwards before timing")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help=DEVICE_HELP)
     p.add_argument(
         "--threads",
         type=int,
@@ -119,16 +122,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    ranges = [float(r) for r in args.ranges.split(",") if r.strip()]
+    try:
+        ranges = [float(r) for r in args.ranges.split(",") if r.strip()]
+        seeds = [int(s) for s in (args.sim_seeds or "").split(",") if s.strip()]
+    except ValueError as exc:
+        print(f"fsd bench range: --ranges / --sim-seeds: {exc}", file=sys.stderr)
+        return 2
     sparsities = [s.strip() for s in args.sparsity.split(",") if s.strip()]
     bad = [s for s in sparsities if s not in SPARSITIES]
     if bad or not ranges:
         print(
-            f"--sparsity must be a subset of {SPARSITIES} (got {bad}); --ranges must not be empty",
+            f"fsd bench range: --sparsity must be a subset of {SPARSITIES} (got {bad}); --ranges must not be empty",
             file=sys.stderr,
         )
         return 2
-    seeds = [int(s) for s in (args.sim_seeds or "").split(",") if s.strip()]
     try:
         inputs = load_inputs(args.input, args.format, seeds, real=not args.no_real)
         if args.sim_seeds is None and not inputs:

@@ -8,10 +8,24 @@ import os
 import sys
 from pathlib import Path
 
+from fsd.errors import EXIT_USAGE, Parser, UserError, check_device, run_reporting
+
+#: Help of the --checkpoint and --device options, the same in every subcommand that has them.
+CHECKPOINT_HELP = "checkpoint file (.pt), or a preset name for its shipped weights (default: %(default)s)"
+DEVICE_HELP = "torch device to run on: cpu, cuda, cuda:N or mps (default: %(default)s)"
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fsd", description="Fully Sparse 3D Object Detection (FSD)")
-    sub = parser.add_subparsers(dest="command", required=True)
+    import fsd
+
+    parser = Parser(
+        prog="fsd",
+        description="Fully Sparse 3D Object Detection (FSD): train, evaluate and run a LiDAR detector. "
+        "`fsd COMMAND --help` lists a command's options.",
+        epilog="A user mistake (a missing file, a bad option value) prints one line and exits with status 2.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {fsd.__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
 
     tr = sub.add_parser("train", help="train a detector")
     tr.add_argument("--preset", default="cpu", help="model preset: cpu, paper, tiny")
@@ -91,11 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulator: amount of extra street clutter in the training world (hedges, vegetation blobs, low "
         "walls, bins, cabinets, pillars; SimConfig.street_clutter; default 0: off, 1: the trained amount)",
     )
-    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--device", default="cpu", help=DEVICE_HELP)
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint")
-    ev.add_argument("--checkpoint", default="cpu", help="checkpoint path or preset name")
+    ev.add_argument("--checkpoint", default="cpu", help=CHECKPOINT_HELP)
     ev.add_argument(
         "--data",
         default="sim:test",
@@ -113,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--frames", type=int, default=None)
     ev.add_argument("--batch-size", type=int, default=4)
-    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--device", default="cpu", help=DEVICE_HELP)
     ev.add_argument("--json", default=None, help="write the metrics JSON here")
     ev.add_argument(
         "--variant", default=None, choices=["nogc"], help="inference-time ablation of a full checkpoint"
@@ -139,8 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
         "a folder, a glob or several inputs make a many-file run (--json: JSON Lines, one object per file)",
     )
     de.add_argument("--format", default=None, help="kitti, av2, nuscenes, pcd, npy, bin (default: infer)")
-    de.add_argument("--checkpoint", default="cpu")
-    de.add_argument("--device", default="cpu")
+    de.add_argument("--checkpoint", default="cpu", help=CHECKPOINT_HELP)
+    de.add_argument("--device", default="cpu", help=DEVICE_HELP)
     de.add_argument(
         "--score-thresh",
         default=None,
@@ -163,15 +177,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     be = sub.add_parser("bench", help="latency and range benchmarks")
-    bsub = be.add_subparsers(dest="bench", required=True)
+    bsub = be.add_subparsers(dest="bench", metavar="BENCHMARK", title="benchmarks")
     la = bsub.add_parser("latency", help="per-stage latency of one model on one cloud")
     la.add_argument("--preset", default="cpu")
-    la.add_argument("--checkpoint", default=None, help="default: the preset's shipped weights")
+    la.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint file (.pt) or preset name (default: --preset's shipped weights)",
+    )
     la.add_argument("--input", default=None, help="point-cloud file (default: AV2 fixture or a sim frame)")
     la.add_argument("--format", default=None)
     la.add_argument("--runs", type=int, default=10)
     la.add_argument("--warmup", type=int, default=2)
-    la.add_argument("--device", default="cpu")
+    la.add_argument("--device", default="cpu", help=DEVICE_HELP)
     la.add_argument("--threads", type=int, default=None)
     la.add_argument("--json", default=None)
     la.add_argument("--saturate", action="store_true", help="thresholds at 0: measure the cost at the caps")
@@ -198,9 +216,11 @@ EXIT_BROKEN_PIPE = 141
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command; a reader that closes stdout early ends it quietly with EXIT_BROKEN_PIPE."""
+    """Run one command. A user mistake (fsd.errors) prints one line, ``fsd COMMAND: message``, and gives
+    status 2; a reader that closes stdout early ends it quietly with EXIT_BROKEN_PIPE."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        rc = _main(argv)
+        rc = run_reporting(_prog(argv), lambda: _main(argv))
         sys.stdout.flush()
     except BrokenPipeError:
         # the standard way (Python docs, "Note on SIGPIPE"): point stdout at devnull so the interpreter's
@@ -211,13 +231,27 @@ def main(argv: list[str] | None = None) -> int:
     return rc
 
 
-def _main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+def _prog(argv: list[str]) -> str:
+    """``fsd`` and the (sub)command words of argv: the prefix of a user mistake's line."""
+    words = [a for a in argv[:2] if not a.startswith("-")]
+    if words[:1] != ["bench"]:
+        words = words[:1]
+    return " ".join(["fsd", *words])
+
+
+def _main(argv: list[str]) -> int:
     if argv[:2] == ["bench", "range"]:
         from fsd.bench_range import main as bench_range_main
 
         return bench_range_main(argv[2:])
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None or (args.command == "bench" and args.bench is None):
+        # bare `fsd` (or `fsd bench`): what there is to run, with a line on each, as a usage error
+        helper = parser if args.command is None else _subparser(parser, "bench")
+        helper.print_help(sys.stderr)
+        return EXIT_USAGE
+    _check_args(args)
     if getattr(args, "threads", None):
         import torch
 
@@ -231,17 +265,22 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "eval":
         from fsd.tasks import run_eval
 
-        result, table = run_eval(
-            args.checkpoint,
-            args.data,
-            args.frames,
-            args.device,
-            args.batch_size,
-            args.variant,
-            args.precision,
-            args.score_thresh,
-            not args.no_stability,
-        )
+        try:
+            result, table = run_eval(
+                args.checkpoint,
+                args.data,
+                args.frames,
+                args.device,
+                args.batch_size,
+                args.variant,
+                args.precision,
+                args.score_thresh,
+                not args.no_stability,
+            )
+        except ValueError as exc:  # fsd.data.readers.load_split names the spec it cannot read
+            if f"{args.data!r}" in str(exc):
+                raise UserError(f"--data {args.data}: {exc}") from exc
+            raise
         print(table)
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))
@@ -249,8 +288,6 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "detect":
         from fsd.tasks import detect_files
 
-        if args.extent is not None and args.extent <= 0:
-            raise SystemExit(f"fsd detect: --extent must be > 0 metres, got {args.extent}")
         failed = detect_files(args, lambda text: print(text, flush=True))
         return 1 if failed else 0
     if args.command == "bench" and args.bench == "latency":
@@ -262,7 +299,35 @@ def _main(argv: list[str] | None = None) -> int:
             Path(args.json).write_text(text)
         print(text)
         return 0
-    return 2
+    return EXIT_USAGE
+
+
+def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices[name]
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse option values that would only fail later (after a model load, or a long run) as UserError."""
+    from fsd.config import PRESETS
+
+    if getattr(args, "device", None) is not None:
+        check_device(args.device)
+    if getattr(args, "preset", None) is not None and args.preset not in PRESETS:
+        raise UserError(f"--preset {args.preset!r}: no such preset; presets are {', '.join(PRESETS)}")
+    if args.command == "detect" and args.extent is not None and args.extent <= 0:
+        raise UserError(f"--extent must be > 0 metres, got {args.extent}")
+    if args.command == "eval":
+        kind, _, split = args.data.partition(":")
+        if kind == "sim" and split not in ("", "train", "val", "test"):
+            raise UserError(f"--data {args.data}: a simulated split is sim:test, sim:val or sim:train")
+        if args.frames is not None and args.frames < 0:
+            raise UserError(f"--frames {args.frames}: must be >= 0 (0: all)")
+    # an output file whose folder is missing would fail only after the whole run
+    for name in ("json",) if args.command in ("eval", "bench") else ():
+        out = getattr(args, name, None)
+        if out and not Path(out).resolve().parent.is_dir():
+            raise UserError(f"--{name} {out}: folder {Path(out).resolve().parent} does not exist")
 
 
 if __name__ == "__main__":

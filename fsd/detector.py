@@ -173,6 +173,32 @@ def save_checkpoint(path: str | Path, model, preset: str, extra: dict | None = N
     torch.save(payload, Path(path))
 
 
+def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """The payload of an fsd checkpoint file (torch.load). A file that is missing, not one torch.load reads
+    or not an fsd checkpoint (no "config" and "model") is a fsd.errors.UserError naming it."""
+    import pickle
+
+    from fsd.errors import UserError
+
+    path = Path(path)
+    if not path.exists():
+        raise UserError(
+            f"checkpoint {path} not found; pass a checkpoint path or a preset name ({', '.join(PRESETS)})"
+        )
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except (pickle.UnpicklingError, EOFError, RuntimeError) as exc:
+        if isinstance(exc, RuntimeError) and "PytorchStreamReader" not in str(exc):
+            raise  # not about the file's bytes (a device, a bug)
+        raise UserError(
+            f"checkpoint {path} is not a torch checkpoint file ({type(exc).__name__}: {exc})"
+        ) from exc
+    if not isinstance(ckpt, dict) or not {"config", "model"} <= set(ckpt):
+        got = f"keys {sorted(map(str, ckpt))[:6]}" if isinstance(ckpt, dict) else f"a {type(ckpt).__name__}"
+        raise UserError(f"checkpoint {path} is not an fsd checkpoint (no 'config' and 'model'; got {got})")
+    return ckpt
+
+
 def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD | DenseDetector, str, str]:
     """(model, preset, source) from a checkpoint path or a preset name (its shipped weights if any)."""
     if path_or_preset in PRESETS:
@@ -189,7 +215,7 @@ def load_model(path_or_preset: str, device: str = "cpu") -> tuple[FSD | DenseDet
         raise FileNotFoundError(
             f"checkpoint {path} not found; pass a checkpoint path or a preset name ({', '.join(PRESETS)})"
         )
-    ckpt = torch.load(path, map_location=device, weights_only=False)
+    ckpt = read_checkpoint(path, device)
     model = build_from_payload(ckpt).to(device)
     return model, ckpt.get("preset", "custom"), str(path)
 

@@ -34,11 +34,10 @@ def run_train(args):
     if getattr(args, "init_modules", None) and not getattr(args, "init", None):
         raise SystemExit("--init-modules needs --init (the checkpoint to take those weights from)")
     if getattr(args, "init", None):
-        import torch
-
         from fsd.config import config_from_dict
+        from fsd.detector import read_checkpoint
 
-        init = torch.load(args.init, map_location="cpu", weights_only=False)
+        init = read_checkpoint(args.init)
         if "dense" in init:
             raise SystemExit("--init: fine-tuning the dense counterpart is not supported")
         cfg = config_from_dict(init["config"])  # the init checkpoint's architecture, not the preset's
@@ -301,15 +300,25 @@ def detect_files(args, emit) -> int:
     import sys
 
     from fsd.detector import load_detector
+    from fsd.errors import UserError
     from fsd.structures import score_thresholds
 
     files, many = expand_inputs(args.input)
-    stems = _output_names(files) if many else [files[0].stem]
+    try:
+        stems = _output_names(files) if many else [files[0].stem]
+    except ValueError as exc:
+        raise UserError(str(exc)) from exc
     png = getattr(args, "png", None)
     json_dir = getattr(args, "json_dir", None)
     detector = load_detector(args.checkpoint, args.device)
     spec = getattr(args, "score_thresh", None)
-    thresholds = score_thresholds(report_thresh(detector) if spec is None else spec, detector.class_names)
+    if spec is None:
+        thresholds = score_thresholds(report_thresh(detector), detector.class_names)
+    else:
+        try:
+            thresholds = score_thresholds(spec, detector.class_names)
+        except ValueError as exc:  # the user's spec: a bad number, a class the model does not have, ...
+            raise UserError(f"--score-thresh {spec}: {exc}") from exc
     args.score_note = (
         f"score >= {report_thresh(detector):g}, the checkpoint's default (--score-thresh to change)"
         if spec is None
@@ -341,10 +350,10 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
     import sys
 
     from fsd.data.calibrate import calibrate_frame
-    from fsd.data.readers import infer_format, read_frame
+    from fsd.data.readers import infer_format
 
+    frame = read_input(path, args.format)
     fmt = args.format or infer_format(path)
-    frame = read_frame(path, fmt)
     mount = None
     if fmt in UNMOUNTED_FORMATS and not getattr(args, "no_calibrate", False):
         frame, mount = calibrate_frame(frame)
@@ -380,6 +389,21 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
         for r in rows
     ]
     return doc, "\n".join(lines)
+
+
+def read_input(path: str | Path, fmt: str | None = None):
+    """A point file the user named, as a Frame (fsd.data.readers.read_frame); a file that is missing, of
+    an unknown format or unreadable is a UserError naming it (the CLIs print one line)."""
+    from fsd.data.readers import read_frame
+    from fsd.errors import UserError
+
+    try:
+        return read_frame(path, fmt)
+    except FileNotFoundError as exc:
+        raise UserError(str(exc)) from exc
+    except (OSError, ValueError, EOFError) as exc:  # garbage bytes, a truncated file, a wrong --format
+        text = str(exc)  # the readers' messages mostly name the file already
+        raise UserError(text if str(path) in text else f"cannot read {path}: {text}") from exc
 
 
 def run_detect(args) -> str:

@@ -1,6 +1,7 @@
 """Pydantic v2 wire models of the FSD service (a leaf: imports nothing from the project)."""
 
 from schemas.messages import (
+    CANONICAL_FRAME_ID,
     MAX_STAMP_NS,
     SENSOR_ID_PATTERN,
     WIRE_MODELS,
@@ -23,6 +24,7 @@ from schemas.messages import (
 )
 
 __all__ = [
+    "CANONICAL_FRAME_ID",
     "MAX_STAMP_NS",
     "SENSOR_ID_PATTERN",
     "WIRE_MODELS",

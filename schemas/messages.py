@@ -30,9 +30,15 @@ Sharding = Literal["dynamic", "static"]
 #: Autoware-style diagnostic level: ok; warn when processing exceeds a threshold; error when it stays over.
 DiagnosticLevel = Literal["ok", "warn", "error"]
 
+#: ``frame_id`` of a cloud already in the canonical frame (ground at z = 0, level, intensity in [0, 1]), as
+#: ``fsd-service publish`` sends simulated clouds and, by default, files: the worker estimates no mount for
+#: such a cloud and applies the identity (MountV1 ``source`` and ``status`` "off", ``applied`` True).
+CANONICAL_FRAME_ID = "canonical"
+
 #: Where a sensor's transform into the canonical frame comes from: an explicit per-sensor entry
 #: (``settings``, always wins), an estimate from the sensor's own clouds (``estimated``), or neither
-#: (``off``: estimation turned off, the clouds are taken as canonical).
+#: (``off``: estimation turned off, or the clouds are canonical (CANONICAL_FRAME_ID); the clouds are taken as
+#: canonical).
 MountSource = Literal["settings", "estimated", "off"]
 
 #: State of a sensor's mount: ``ok`` (the transform is applied), ``pending`` (too few clouds yet),
@@ -180,7 +186,9 @@ class MountV1(_Wire):
     ok does not undo an ok one: ``held`` is True, ``status`` and ``reason`` say what the latest estimate
     found, and the values (height to ground points) are those of the last ok estimate, still applied. Before
     a sensor's first ok estimate the identity is used. For ``"settings"`` the values are read from the
-    matching per-sensor entry; for ``"off"`` nothing is estimated (identity).
+    matching per-sensor entry; for ``"off"`` nothing is estimated (identity): ``applied`` is False when
+    estimation is turned off, True when the sensor's clouds arrive in the canonical frame (``frame_id`` is
+    CANONICAL_FRAME_ID), where the identity is the right transform.
     """
 
     source: MountSource = Field(description="settings (explicit entry), estimated (from the clouds) or off.")

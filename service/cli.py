@@ -8,6 +8,7 @@ import socket
 import sys
 from pathlib import Path
 
+from fsd.errors import EXIT_USAGE, Parser, run_reporting
 from service.settings import StartupError
 
 
@@ -38,15 +39,28 @@ def _zenoh_overrides(args: argparse.Namespace) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fsd-service", description="FSD LiDAR detection service on zenoh")
-    sub = parser.add_subparsers(dest="command", required=True)
+    import fsd
+
+    parser = Parser(
+        prog="fsd-service",
+        description="FSD LiDAR detection service on zenoh: a worker that detects objects in the point clouds "
+        "published on the bus, and tools to publish, watch and check it. `fsd-service COMMAND --help` "
+        "lists a command's options.",
+        epilog="A user mistake (a missing file, a bad option value, no router) prints one line and exits "
+        "with status 2.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {fsd.__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
 
     run = sub.add_parser("run", help="run the detection worker")
     _zenoh_flags(run)
     run.add_argument("--worker-id", help="worker id (default <host>-<pid>)")
     run.add_argument("--input-key", help="key expression of the clouds (default lidar/*/points)")
-    run.add_argument("--checkpoint", help="checkpoint path or preset name (default: shipped 'cpu')")
-    run.add_argument("--device", help="cpu | cuda | cuda:N (default cpu)")
+    run.add_argument(
+        "--checkpoint",
+        help="checkpoint file (.pt) or preset name whose shipped weights to use (default: the shipped 'cpu')",
+    )
+    run.add_argument("--device", help="torch device to run the model on: cpu, cuda or cuda:N (default: cpu)")
     run.add_argument("--max-batch", type=int, help="largest batch (default 4)")
     run.add_argument("--max-wait-ms", type=float, help="longest wait to fill a batch, ms (default 5)")
     run.add_argument("--inbox-depth", type=int, help="clouds kept per sensor (default 1: latest wins)")
@@ -95,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--score-thresh",
         metavar="SPEC",
         help="per-class minimum score of the published boxes: 0.3, one per class in class order "
-        "(0.4,0.3,0.3,0.3,0.3) or class:value pairs (0.2,car:0.4) (default: the checkpoint's)",
+        "(0.4,0.3,0.3,0.3,0.3) or class:value pairs (0.2,car:0.4) (default: the checkpoint's reporting "
+        "threshold, TestConfig.report_thresh)",
     )
     run.add_argument("--membership-key", help="liveliness prefix of the dynamic pool (default fsd/workers)")
     ros = run.add_argument_group("ROS 2 over rmw_zenoh (README, ROS 2)")
@@ -178,9 +193,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--sensors", type=int, default=1, help="number of simulated sensors")
     demo.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor")
     demo.add_argument(
-        "--checkpoint", default="cpu", help="checkpoint path or preset (default: shipped 'cpu')"
+        "--checkpoint",
+        default="cpu",
+        help="checkpoint file (.pt) or preset name whose shipped weights to use (default: the shipped 'cpu')",
     )
-    demo.add_argument("--device", default="cpu")
+    demo.add_argument(
+        "--device", default="cpu", help="torch device to run the model on: cpu, cuda or cuda:N (default: cpu)"
+    )
     demo.add_argument(
         "--max-points", type=int, help="subsample each simulated cloud to at most this many points"
     )
@@ -236,58 +255,68 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if args.command == "run":
-            return _run(args)
-        if args.command == "demo":
-            from service.demo import run_demo
+    """Run one command. A user mistake (a StartupError, a missing file, a bad option value: fsd.errors) prints
+    one line, ``fsd-service COMMAND: message``, and gives status 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # bare `fsd-service`: what there is to run, with a line on each
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    return run_reporting(f"fsd-service {args.command}", lambda: _command(args), extra=(StartupError,))
 
-            return run_demo(
-                frames=args.frames,
-                num_sensors=args.sensors,
-                rate_hz=args.rate,
-                checkpoint=args.checkpoint,
-                device=args.device,
-                max_points=args.max_points,
-                port=args.port,
-                quiet=args.quiet,
-                view_port=args.view,
-            )
-        from service.settings import load_client_settings
 
-        settings = load_client_settings(**_zenoh_overrides(args))
-        if args.command == "publish":
-            from service.tools import run_publish
+def _command(args: argparse.Namespace) -> int:
+    if args.command == "run":
+        return _run(args)
+    if args.command == "demo":
+        from service.demo import run_demo
+        from service.settings import load_worker_settings
 
-            return run_publish(
-                settings,
-                sensors=args.sensor or ["front"],
-                source=args.source,
-                files=args.files,
-                fmt=args.fmt,
-                frame=args.frame,
-                rate_hz=args.rate,
-                count=args.count,
-                seed=args.seed,
-                max_points=args.max_points,
-                wait_subscriber_s=args.wait_subscriber_s,
-            )
-        if args.command == "view":
-            from service.view import run_view
+        # the demo's worker is a subprocess: refuse a bad checkpoint or device here, in one line
+        load_worker_settings(checkpoint=args.checkpoint, device=args.device)
 
-            return run_view(settings, args.port, args.host, args.record, args.duration)
-        if args.command == "echo":
-            from service.tools import run_echo
+        return run_demo(
+            frames=args.frames,
+            num_sensors=args.sensors,
+            rate_hz=args.rate,
+            checkpoint=args.checkpoint,
+            device=args.device,
+            max_points=args.max_points,
+            port=args.port,
+            quiet=args.quiet,
+            view_port=args.view,
+        )
+    from service.settings import load_client_settings
 
-            return run_echo(settings, args.count, args.duration, not args.no_health)
-        from service.tools import run_health
+    settings = load_client_settings(**_zenoh_overrides(args))
+    if args.command == "publish":
+        from service.tools import run_publish
 
-        worker_id = f"{socket.gethostname()}-$*" if args.this_host else args.worker_id
-        return run_health(settings, worker_id, args.timeout, args.json)
-    except StartupError as exc:
-        print(f"fsd-service {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return run_publish(
+            settings,
+            sensors=args.sensor or ["front"],
+            source=args.source,
+            files=args.files,
+            fmt=args.fmt,
+            frame=args.frame,
+            rate_hz=args.rate,
+            count=args.count,
+            seed=args.seed,
+            max_points=args.max_points,
+            wait_subscriber_s=args.wait_subscriber_s,
+        )
+    if args.command == "view":
+        from service.view import run_view
+
+        return run_view(settings, args.port, args.host, args.record, args.duration)
+    if args.command == "echo":
+        from service.tools import run_echo
+
+        return run_echo(settings, args.count, args.duration, not args.no_health)
+    from service.tools import run_health
+
+    worker_id = f"{socket.gethostname()}-$*" if args.this_host else args.worker_id
+    return run_health(settings, worker_id, args.timeout, args.json)
 
 
 if __name__ == "__main__":

@@ -92,6 +92,22 @@ def mount_message(mount: SensorMount) -> MountV1:
             num_clouds=0,
             num_ground_points=0,
         )
+    if (
+        mount.source == "canonical"
+    ):  # on the wire "off" (nothing estimated), but the identity is right: applied
+        return MountV1(
+            source="off",
+            status="off",
+            reason="the clouds arrive in the canonical frame (frame_id 'canonical'): no mount estimate is needed",
+            applied=True,
+            height_m=0.0,
+            roll_deg=0.0,
+            pitch_deg=0.0,
+            intensity_scale=1.0,
+            confidence=1.0,
+            num_clouds=0,
+            num_ground_points=0,
+        )
     est = mount.estimate
     if mount.source == "off" or est is None:
         off = mount.source == "off"

@@ -6,7 +6,10 @@ the sensor frame, decimated to ``calibrate_max_points``: every cloud until the e
 window is full), then one cloud per ``calibrate_period_s`` to notice a sensor that moved. Only an "ok"
 estimate is applied; any other status (pending, unstable, no ground, ...) is reported, and the sensor keeps
 the transform of its last ok estimate ("held") or, before its first ok estimate, the identity. A new ok
-estimate replaces the held one. With ``calibrate`` off such a sensor uses the identity. Runs on the
+estimate replaces the held one. With ``calibrate`` off such a sensor uses the identity. A cloud whose
+``frame_id`` is ``canonical`` (schemas.CANONICAL_FRAME_ID: simulated clouds, ``fsd-service publish --frame
+canonical``) is already in the canonical frame: nothing is estimated, the identity is applied and nothing
+is logged (an estimate on it would only find the ground "above the sensor"). Runs on the
 predictor thread only (docs/ARCHITECTURE.md §4.1); not thread-safe.
 """
 
@@ -20,10 +23,12 @@ from typing import Literal
 import numpy as np
 
 from fsd.data.calibrate import MountCalibrator, MountEstimate
+from schemas.messages import CANONICAL_FRAME_ID
 from service.predictor import IDENTITY, SensorTransform
 from service.settings import SensorSettings, WorkerSettings
 
-MountSourceName = Literal["settings", "estimated", "off"]
+#: MountV1.source, plus "canonical": the clouds arrive in the canonical frame (sent as source "off", applied).
+MountSourceName = Literal["settings", "estimated", "off", "canonical"]
 
 
 def calibration_points(points: np.ndarray, fields: tuple[str, ...], max_points: int) -> np.ndarray:
@@ -61,7 +66,7 @@ class SensorMount:
     @property
     def applied(self) -> bool:
         """Whether the transform in use moves the clouds (settings, or an ok estimate, current or held)."""
-        return self.source == "settings" or self.last_ok is not None
+        return self.source in ("settings", "canonical") or self.last_ok is not None
 
     @property
     def held(self) -> bool:
@@ -72,6 +77,8 @@ class SensorMount:
     def status(self) -> str:
         if self.source == "settings":
             return "ok"
+        if self.source == "canonical":
+            return "off"
         if self.source == "off":
             return "off"
         return "pending" if self.estimate is None else self.estimate.status
@@ -101,10 +108,12 @@ class SensorMounts:
     def get(self, sensor_id: str, key: str) -> SensorMount | None:
         return self._mounts.get((sensor_id, key))
 
-    def _new(self, sensor_id: str, key: str) -> SensorMount:
+    def _new(self, sensor_id: str, key: str, canonical: bool = False) -> SensorMount:
         entry = self.settings.sensor_for(sensor_id, key)
         if entry is not None:
             return SensorMount("settings", SensorTransform(entry.transform(), entry.intensity_scale), entry)
+        if canonical:
+            return SensorMount("canonical", IDENTITY)
         if not self.settings.calibrate:
             return SensorMount("off", IDENTITY)
         return SensorMount("estimated", IDENTITY, calibrator=MountCalibrator(self.window, self.min_clouds))
@@ -116,13 +125,20 @@ class SensorMounts:
         points: np.ndarray,
         fields: tuple[str, ...],
         now_s: float | None = None,
+        frame_id: str | None = None,
     ) -> SensorTransform:
-        """The transform for this cloud [N, F] (sensor frame), after feeding it to the sensor's estimate if due."""
+        """The transform for this cloud [N, F] (in frame_id), after feeding it to the sensor's estimate if due.
+
+        A cloud in CANONICAL_FRAME_ID gets the identity and feeds no estimate; a sensor that switches between
+        canonical and sensor-frame clouds starts its mount afresh (a settings entry always stays)."""
         now_s = time.monotonic() if now_s is None else now_s
+        canonical = frame_id == CANONICAL_FRAME_ID
         mount = self._mounts.get((sensor_id, key))
+        if mount is not None and mount.source != "settings" and (mount.source == "canonical") != canonical:
+            mount = None
         first = mount is None
         if mount is None:
-            mount = self._mounts[(sensor_id, key)] = self._new(sensor_id, key)
+            mount = self._mounts[(sensor_id, key)] = self._new(sensor_id, key, canonical)
             if self.on_update is not None:  # health knows the sensor's source before any fit (or failure)
                 self.on_update(sensor_id, key, mount, False)
         before = mount.status

@@ -20,7 +20,7 @@ from typing import Literal, TextIO
 import numpy as np
 import zenoh
 
-from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1, MountV1
+from schemas import CANONICAL_FRAME_ID, DetectionsV1, ErrorV1, HealthV1, LatencyV1, MountV1
 from service.codec import encode_cloud
 from service.settings import ClientSettings, StartupError
 from service.transport import MSGPACK, open_session
@@ -50,7 +50,7 @@ def sim_frames(seed: int, num_frames: int = 8, max_points: int | None = None) ->
         if max_points is not None and len(pts) > max_points:
             keep = np.random.default_rng(seed + i).choice(len(pts), max_points, replace=False)
             pts = pts[np.sort(keep)]
-        out.append(CloudFrame(np.ascontiguousarray(pts), "canonical"))
+        out.append(CloudFrame(np.ascontiguousarray(pts), CANONICAL_FRAME_ID))
     return out
 
 
@@ -63,17 +63,17 @@ def file_frames(
     'sensor' moves them back into the file's own frame (frame_id 'sensor'), so the worker needs that
     sensor's z offset or extrinsic in its settings.
     """
-    from fsd.data.readers import read_frame
     from fsd.structures import transform_points
+    from fsd.tasks import read_input
 
     out = []
     for path in paths:
-        fr = read_frame(path, fmt)
+        fr = read_input(path, fmt)  # a missing or unreadable file: a one-line UserError (fsd.errors)
         pts = np.asarray(fr.points, dtype=np.float32)[:, :4]
         if frame == "sensor":
             out.append(CloudFrame(transform_points(pts, fr.sensor_from_canonical), "sensor"))
         else:
-            out.append(CloudFrame(pts, "canonical"))
+            out.append(CloudFrame(pts, CANONICAL_FRAME_ID))
     if not out:
         raise StartupError("no input files given (use --files PATH ...)")
     return out

@@ -9,6 +9,8 @@ cannot carry fragmented messages.
 from __future__ import annotations
 
 import json
+import re
+import socket
 
 import zenoh
 
@@ -58,10 +60,61 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         endpoints = json.loads(cfg.get_json("connect/endpoints"))
         listen = json.loads(cfg.get_json("listen/endpoints"))
         if mode == "client":
-            hint = f"is a zenoh router running and reachable at {endpoints}?"
+            hint = _client_hint(cfg, settings, endpoints)
         else:
             hint = f"is another process already listening on {listen}? (pick another with --listen)"
-        raise StartupError(f"could not open the zenoh session in {mode} mode: {exc}; {hint}") from None
+        said = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()  # zenoh's Rust source location
+        raise StartupError(f"could not open the zenoh session in {mode} mode: {said}; {hint}") from None
+
+
+#: How a client passes its credentials (README, Deploy): the usrpwd block of a zenoh config file.
+CREDENTIALS_HOW = (
+    "pass them in a zenoh JSON5 config file holding transport: { auth: { usrpwd: { user: ..., password: ... } } } "
+    "with --zenoh-config FILE or FSD_ZENOH_CONFIG=FILE (e.g. deploy/zenoh/client-publisher.json5)"
+)
+
+
+def _client_hint(cfg: zenoh.Config, settings: ZenohSettings, endpoints: list[str]) -> str:
+    """What to check when a client session does not open: the router, or its authentication.
+
+    zenoh says the same ("Unable to connect") whether nothing listens or the router refused the
+    credentials; a TCP connect to each endpoint tells the two apart where it can."""
+    user = _config_value(cfg, "transport/auth/usrpwd/user")
+    source = settings.zenoh_config or "the settings"
+    if user:
+        auth = (
+            f"authentication may be the cause: check that the credentials of user {user!r} "
+            f"(transport/auth/usrpwd in {source}) match the router's user:password dictionary"
+        )
+    else:
+        auth = (
+            "authentication may be the cause: no credentials are configured, and a router that requires "
+            f"them (usrpwd, as deploy/zenoh/router.json5 does) refuses the session; {CREDENTIALS_HOW}"
+        )
+    answering = [ep for ep in endpoints if _tcp_answers(ep)]
+    if answering:
+        return f"a router answers at {answering} but did not accept this session: {auth}"
+    return f"is a zenoh router running and reachable at {endpoints}? If one is, {auth}"
+
+
+def _config_value(cfg: zenoh.Config, key: str):
+    try:
+        return json.loads(cfg.get_json(key))
+    except (zenoh.ZError, ValueError):  # the key is absent from this zenoh version's config
+        return None
+
+
+def _tcp_answers(endpoint: str, timeout_s: float = 0.5) -> bool:
+    """Whether a TCP connection to a tcp/ or tls/ endpoint (``tcp/host:port``) is accepted."""
+    proto, _, addr = endpoint.partition("/")
+    if proto not in ("tcp", "tls", "ws"):
+        return False
+    host, _, port = addr.split("#")[0].split("?")[0].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def sensor_from_key(pattern: str, key: str) -> str:

@@ -530,11 +530,14 @@ class Worker:
     def _transform_for(self, sensor_id: str, item: _Inbound) -> SensorTransform:
         """The sensor's transform into the canonical frame: its settings entry, else its mount estimate.
 
-        The cloud (still in the sensor frame) feeds the sensor's estimate first when a fit is due (service.mount).
+        The cloud (still in the sensor frame) feeds the sensor's estimate first when a fit is due (service.mount);
+        a cloud in the canonical frame (frame_id 'canonical') gets the identity and no estimate.
         """
         cloud = item.cloud
         try:
-            return self._mounts.transform_for(sensor_id, item.key, cloud.points, cloud.msg.fields)
+            return self._mounts.transform_for(
+                sensor_id, item.key, cloud.points, cloud.msg.fields, frame_id=cloud.msg.frame_id
+            )
         except (
             Exception
         ) as exc:  # a failing estimate never stops serving: the cloud keeps the current transform

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
@@ -40,6 +41,71 @@ def test_console_script_prints_usage(script: str) -> None:
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()
+
+
+@pytest.mark.parametrize("script", ["fsd", "fsd-service"])
+def test_version_flag_prints_the_version(script: str) -> None:
+    import fsd
+
+    exe = BIN / script
+    if not exe.exists():
+        pytest.skip(f"{script} not installed in this environment")
+    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=120)
+    assert (out.returncode, out.stdout, out.stderr) == (0, f"{script} {fsd.__version__}\n", "")
+
+
+def _parsers(script: str) -> dict[str, argparse.ArgumentParser]:
+    """Every (sub)command's parser of a CLI by its prog ("fsd", "fsd detect", "fsd bench latency", ...)."""
+    if script == "fsd":
+        from fsd.bench_range import build_parser as bench_range_parser
+        from fsd.cli import build_parser
+    else:
+        from service.cli import build_parser
+    found: dict[str, argparse.ArgumentParser] = {}
+    todo = [build_parser()]
+    while todo:
+        parser = todo.pop()
+        found[parser.prog] = parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                todo += [p for p in action.choices.values() if p.add_help]  # `bench range` parses on its own
+    if script == "fsd":
+        found["fsd bench range"] = bench_range_parser()
+    return found
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """name -> help of each subcommand of a parser."""
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest: str(a.help) for a in action._choices_actions}
+
+
+@pytest.mark.parametrize("argv", [["fsd"], ["fsd-service"], ["fsd", "bench"]])
+def test_bare_command_lists_its_subcommands_and_what_each_does(argv: list[str]) -> None:
+    exe = BIN / argv[0]
+    if not exe.exists():
+        pytest.skip(f"{argv[0]} not installed in this environment")
+    out = subprocess.run([str(exe), *argv[1:]], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    text = " ".join(out.stderr.split())  # argparse wraps long help lines
+    subs = _subcommands(_parsers(argv[0])[" ".join(argv)])
+    assert len(subs) >= 2
+    for name, help_text in subs.items():
+        assert f"{name} {' '.join(help_text.split())}" in text, (name, out.stderr)
+
+
+@pytest.mark.parametrize("script", ["fsd", "fsd-service"])
+def test_checkpoint_device_and_score_thresh_options_say_what_they_take(script: str) -> None:
+    seen = set()
+    for prog, parser in _parsers(script).items():
+        for action in parser._actions:
+            for flag in {"--checkpoint", "--device", "--score-thresh"} & set(action.option_strings):
+                seen.add(flag)
+                assert action.help and len(action.help) > 20, (prog, flag, action.help)
+                assert "default" in action.help, (prog, flag, action.help)
+                if flag == "--device":
+                    assert "cpu" in action.help and "cuda" in action.help, (prog, action.help)
+    assert seen == {"--checkpoint", "--device", "--score-thresh"}
 
 
 def test_version_has_one_source():

@@ -73,6 +73,15 @@ def _run(argv: list[str]) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
+def _user_mistake(capsys, argv: list[str], needle: str) -> None:
+    """argv is a user mistake: exit status 2, nothing on stdout, ONE line `fsd detect: ...` naming it."""
+    capsys.readouterr()
+    rc, out = _run(argv)
+    err = capsys.readouterr().err
+    assert (rc, out) == (2, ""), err
+    assert err.startswith("fsd detect: ") and err.count("\n") == 1 and needle in err, err
+
+
 def test_folder_gives_json_lines_in_order_with_per_class_thresholds(stub, scans, tmp_path):
     rc, out = _run(["detect", "--input", str(scans), "--json", "--no-calibrate", "--json-dir",
                     str(tmp_path / "js"), "--score-thresh", "car:0.4,pedestrian:0.3"])  # fmt: skip
@@ -99,7 +108,7 @@ def test_glob_and_threshold_forms(stub, scans, thresh, labels):
     assert got == (labels or ["car", "car", "pedestrian", "cyclist"])
 
 
-def test_one_file_keeps_the_indented_document_and_bad_threshold_is_an_error(stub, scans):
+def test_one_file_keeps_the_indented_document_and_bad_threshold_is_an_error(stub, scans, capsys):
     rc, out = _run(["detect", "--input", str(scans / "a.npy"), "--json", "--no-calibrate"])
     doc = json.loads(out)
     # no --score-thresh: the checkpoint's reporting threshold (0.3 for a model without one) drops the 0.05 box
@@ -107,11 +116,15 @@ def test_one_file_keeps_the_indented_document_and_bad_threshold_is_an_error(stub
     assert doc["score_thresh"] == {name: 0.3 for name in doc["score_thresh"]}
     rc, text = _run(["detect", "--input", str(scans / "a.npy"), "--no-calibrate"])
     assert "3 detections" in text and "score >= 0.3, the checkpoint's default" in text
-    with pytest.raises(ValueError, match="'van': no such class"):
-        _run(["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--score-thresh", "van:0.3"])
+    bad = ["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--score-thresh"]
+    _user_mistake(
+        capsys, [*bad, "van:0.3"], "--score-thresh van:0.3: score threshold for 'van': no such class"
+    )
+    _user_mistake(capsys, [*bad, "0.2,car:x"], "'x' is not a number")
+    _user_mistake(capsys, [*bad, "1.5"], "outside [0, 1]")
 
 
-def test_png_folder_and_extent(stub, scans, tmp_path):
+def test_png_folder_and_extent(stub, scans, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     from matplotlib.image import imread
 
@@ -124,8 +137,9 @@ def test_png_folder_and_extent(stub, scans, tmp_path):
     )
     wide, narrow = imread(tmp_path / "w.png"), imread(tmp_path / "png" / "a.png")
     assert wide.shape == narrow.shape and np.abs(wide - narrow).sum() > 1000  # a 15 m view differs from 50 m
-    with pytest.raises(SystemExit, match="--extent must be > 0"):
-        _run(["detect", "--input", str(scans / "a.npy"), "--extent", "0"])
+    _user_mistake(
+        capsys, ["detect", "--input", str(scans / "a.npy"), "--extent", "0"], "--extent must be > 0"
+    )
 
 
 def test_bad_file_in_folder_is_reported_and_skipped(stub, scans, capsys):
@@ -134,10 +148,10 @@ def test_bad_file_in_folder_is_reported_and_skipped(stub, scans, capsys):
     assert rc == 1 and len(out.splitlines()) == 3
     err = capsys.readouterr().err
     assert "error: " in err and "broken.npy" in err
-    with pytest.raises(FileNotFoundError, match="matches no file"):
-        _run(["detect", "--input", str(scans / "*.pcd")])
-    with pytest.raises(FileNotFoundError, match="no such file or folder"):
-        _run(["detect", "--input", str(scans / "missing.npy")])
+    _user_mistake(capsys, ["detect", "--input", str(scans / "*.pcd")], "matches no file")
+    _user_mistake(capsys, ["detect", "--input", str(scans / "missing.npy")], "no such file or folder")
+    # one broken file on its own is a user mistake too, not a traceback
+    _user_mistake(capsys, ["detect", "--input", str(scans / "broken.npy")], "broken.npy")
 
 
 def test_closed_stdout_ends_quietly_with_141(scans):

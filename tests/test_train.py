@@ -230,12 +230,17 @@ def test_mixed_source_draws_real_frames_at_its_share_and_keeps_them_labelled():
         MixedTrainSource(sim, real, real_share=0.0)
 
 
-def test_train_cli_refuses_a_bad_data_spec(tmp_path):
+def test_train_cli_refuses_a_bad_data_spec(tmp_path, capsys):
+    """A bad --data is a user mistake: one line on stderr naming it, exit status 2 (issue 26, point 6)."""
     from fsd.cli import main
 
     for spec in ("kitti:x", "sim+", "sim+sim:test"):
-        with pytest.raises(SystemExit, match="--data"):
-            main(["train", "--preset", "tiny", "--data", spec, "--steps", "1", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="does not exist"):
-        main(["train", "--preset", "tiny", "--data", f"sim+av1-train:{tmp_path}/none", "--steps", "1",
-              "--num-frames", "2", "--out", str(tmp_path)])  # fmt: skip
+        assert (
+            main(["train", "--preset", "tiny", "--data", spec, "--steps", "1", "--out", str(tmp_path)]) == 2
+        )
+        err = capsys.readouterr().err
+        assert err.startswith(f"fsd train: --data {spec!r}: ") and err.count("\n") == 1, err
+    assert main(["train", "--preset", "tiny", "--data", f"sim+av1-train:{tmp_path}/none", "--steps", "1",
+                 "--num-frames", "2", "--out", str(tmp_path)]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.startswith("fsd train: --data ") and "does not exist" in err and err.count("\n") == 1, err

@@ -131,7 +131,7 @@ def _num_prims(scene) -> int:
     return len(p.box_owner) + len(p.cyl_owner) + len(p.sph_owner)
 
 
-def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world_alone():
+def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world_alone(capsys):
     base = simulate(5, SMALL)
     assert SMALL.street_clutter == 0.0
     again = simulate(5, replace(SMALL, street_clutter=0.0))
@@ -154,7 +154,8 @@ def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world
             assert not polys[i].intersects(polys[j]) or polys[i].intersection(polys[j]).area < 1e-9, (i, j)
     # More of the cloud now comes from clutter above the ground.
     assert len(cluttered.frame.points) != len(base.frame.points)
-    with pytest.raises(SystemExit, match="street-clutter"):
-        from fsd.cli import main
+    from fsd.cli import main
 
-        main(["train", "--street-clutter", "-1", "--steps", "1", "--out", "/nonexistent/never"])
+    capsys.readouterr()
+    assert main(["train", "--street-clutter", "-1", "--steps", "1", "--out", "/nonexistent/never"]) == 2
+    assert capsys.readouterr().err == "fsd train: --street-clutter -1.0: must be >= 0\n"
