@@ -364,8 +364,10 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
         from fsd.viz import render_bev
 
         gt = frame.boxes if len(frame.boxes) else None
+        note = getattr(args, "score_note", None)  # in the PNG without its "(--score-thresh ...)" hint
         render_bev(png_path, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt,
-                   class_names=det.class_names, extent_m=getattr(args, "extent", None))  # fmt: skip
+                   class_names=det.class_names, extent_m=getattr(args, "extent", None), title=path.name,
+                   subtitle=note.split(" (")[0] if note else None)  # fmt: skip
     in_file = det.transformed(frame.sensor_from_canonical)
     rows = [
         {

@@ -142,6 +142,23 @@ def test_png_folder_and_extent(stub, scans, tmp_path, capsys):
     )
 
 
+def test_png_title_names_the_file_and_threshold(stub, scans, tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    import fsd.viz
+
+    seen: list[dict] = []
+    real = fsd.viz.render_bev
+    monkeypatch.setattr(fsd.viz, "render_bev", lambda *a, **k: seen.append(k) or real(*a, **k))
+    png = tmp_path / "a.png"
+    argv = ["detect", "--input", str(scans / "a.npy"), "--no-calibrate", "--png", str(png)]
+    for thresh in ([], ["--score-thresh", "car:0.4"]):
+        assert _run([*argv, *thresh])[0] == 0
+    assert [(k["title"], k["subtitle"]) for k in seen] == [
+        ("a.npy", "score >= 0.3, the checkpoint's default"), ("a.npy", "score >= car:0.4"),
+    ]  # fmt: skip
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
 def test_bad_file_in_folder_is_reported_and_skipped(stub, scans, capsys):
     (scans / "broken.npy").write_bytes(b"not numpy")
     rc, out = _run(["detect", "--input", str(scans), "--json", "--no-calibrate"])
