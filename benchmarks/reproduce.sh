@@ -50,15 +50,36 @@ $BIN/python -c "import torch; a = torch.load('runs/stage1.pt', weights_only=Fals
 c = torch.load('runs/cpu_v10_pedw/model.pt', weights_only=False); c['inference_tuned'] = a['inference_tuned']; \
 torch.save(c, 'fsd/weights/cpu.pt')"
 
+# 2c. The shipped weights: a fine-tune of 2b's (the weights of commit edfe6d9) on simulated frames mixed with the
+#     Argoverse 1 log's first two thirds (40% of the frames; real pedestrians pasted into real scans), attention
+#     groups cut per window (flat_block 1), random x/y translation of std 3 m; the checkpoint and the reporting
+#     threshold chosen on the log's last third (av1-val), never on the fixture frames (docs/TRAINING.md).
+AV1=../shared/data/real/argoverse1
+git show edfe6d9:fsd/weights/cpu.pt > runs/cpu_edfe6d9.pt
+OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_edfe6d9.pt --flat-block 1 --data "sim+av1-train:$AV1" --real-share 0.4 \
+  --trans-xy 3 --seg-class-weight 1,1,1,3,3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 \
+  --keep-checkpoints --out runs/cpu_v13_real_win
+for ckpt in runs/cpu_v13_real_win/step_*.pt; do
+  $BIN/fsd eval --checkpoint "$ckpt" --data "av1-val:$AV1" --no-stability --json "${ckpt%.pt}_av1val.json"
+done
+$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
+$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
+
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 8 --json docs/metrics/fsd_sim_test_smoke.json
+$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 8 \
+  --json docs/metrics/fsd_sim_test_smoke.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
   --json docs/metrics/fsd_nogc_sim_test.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
   --json docs/metrics/fsd_sim_test_fp32.json
 $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
-$BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/real_frames.json
+$BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt,benchmarks/weights/dense_cpu.pt \
+  --json docs/metrics/real_frames.json
+$BIN/python benchmarks/sim_vs_real.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/sim_vs_real.json
+$BIN/python benchmarks/isa_spread.py --frames 40 --json docs/metrics/isa_spread_fp32.json
+$BIN/python benchmarks/isa_spread.py --frames 40 --precision bf16 --settings native,avx2 --threads 2 \
+  --json docs/metrics/isa_spread_bf16.json
 $BIN/python benchmarks/stability.py
 $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
 

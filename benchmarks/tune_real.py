@@ -89,6 +89,10 @@ def main(argv: list[str] | None = None) -> int:
         apply(detector.model, cfg)
         ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
         extra = {k: v for k, v in ckpt.items() if k not in ("model", "config", "preset", "version")}
+        extra["inference_tuned"] = {
+            **extra.get("inference_tuned", {}),
+            "real": {"split": args.data, "candidate": args.pick, "report_thresh": args.report_thresh},
+        }
         save_checkpoint(args.write, detector.model, ckpt.get("preset", "cpu"), extra)
         print(f"wrote {args.write}: {args.pick}, report_thresh {args.report_thresh}")
         return 0
