@@ -59,9 +59,9 @@ git show edfe6d9:fsd/weights/cpu.pt > runs/cpu_edfe6d9.pt
 OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_edfe6d9.pt --flat-block 1 --data "sim+av1-train:$AV1" --real-share 0.4 \
   --trans-xy 3 --seg-class-weight 1,1,1,3,3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 \
   --keep-checkpoints --out runs/cpu_v13_real_win
-for ckpt in runs/cpu_v13_real_win/step_*.pt; do
-  $BIN/fsd eval --checkpoint "$ckpt" --data "av1-val:$AV1" --no-stability --json "${ckpt%.pt}_av1val.json"
-done
+$BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win --data "av1-val:$AV1"
+CHOSEN=$($BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win --data "av1-val:$AV1" --print-path)
+REPORT=${REPORT:-0.5}  # the reporting threshold read off tune_real's table: at most 3 false positives per frame
 $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
 $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
 

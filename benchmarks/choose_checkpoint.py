@@ -1,0 +1,68 @@
+"""Choose a training run's checkpoint on a REAL validation split (never on test or fixture frames).
+
+Evaluates every step_NNNNNN.pt a run kept (`fsd train --keep-checkpoints`) with `fsd eval` on --data (results
+cached beside each checkpoint as step_NNNNNN_<split kind>.json), prints one row per checkpoint (centre AP per
+class group, false positives per frame at the checkpoint's reporting threshold) and the chosen one: the
+highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out).
+
+    .venv/bin/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win \
+        --data av1-val:../shared/data/real/argoverse1 [--print-path]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+GROUPS = ("vehicle", "pedestrian")
+
+
+def objective(real: dict) -> float:
+    aps = [real["groups"][g]["ap"] for g in GROUPS if real["groups"][g]["ap"] is not None]
+    return sum(aps) / len(aps) if aps else 0.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from fsd.tasks import run_eval
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", required=True, help="training run folder with step_*.pt")
+    p.add_argument("--data", required=True, help="a real split, e.g. av1-val:DIR")
+    p.add_argument("--print-path", action="store_true", help="print only the chosen checkpoint's path")
+    args = p.parse_args(argv)
+    if args.data.startswith("sim"):
+        raise SystemExit("choose on a real validation split, not on simulated frames")
+    kind = args.data.partition(":")[0]
+    ckpts = sorted(Path(args.run).glob("step_*.pt"))
+    if not ckpts:
+        raise SystemExit(f"{args.run}: no step_*.pt (train with --keep-checkpoints)")
+    rows = []
+    for ckpt in ckpts:
+        cache = ckpt.with_name(f"{ckpt.stem}_{kind}.json")
+        if cache.exists():
+            result = json.loads(cache.read_text())
+        else:
+            result, _ = run_eval(str(ckpt), args.data, None, stability=False)
+            cache.write_text(json.dumps(result, indent=2) + "\n")
+        rows.append((ckpt, result["real"]))
+    best = max(rows, key=lambda r: objective(r[1]))
+    if args.print_path:
+        print(best[0])
+        return 0
+    print(f"{args.data}: {len(rows)} checkpoints of {args.run}\n")
+    print("| checkpoint | vehicle AP | pedestrian AP | cyclist AP | FP/frame (score) | objective |")
+    print("|---|---|---|---|---|---|")
+    for ckpt, real in rows:
+        cells = ["-" if real["groups"][g]["ap"] is None else f"{100 * real['groups'][g]['ap']:.1f}"
+                 for g in ("vehicle", "pedestrian", "cyclist")]  # fmt: skip
+        mark = " **chosen**" if ckpt == best[0] else ""
+        print(f"| {ckpt.name}{mark} | {' | '.join(cells)} | {real['fp_per_frame']:.2f} ({real['score_thresh']:g}) | "
+              f"{100 * objective(real):.1f} |")  # fmt: skip
+    print(f"\nchosen: {best[0]}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
