@@ -56,3 +56,21 @@ def test_sim_vs_real_prints_a_row_per_source(capsys, tmp_path):
     out = capsys.readouterr().out
     assert "| sim training | 1 |" in out
     assert (tmp_path / "s.json").exists()
+
+
+def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_path, capsys):
+    import json
+
+    from benchmarks.choose_checkpoint import main as choose
+
+    def real(vehicle, pedestrian):
+        groups = {"vehicle": {"ap": vehicle}, "pedestrian": {"ap": pedestrian}, "cyclist": {"ap": None}}
+        return {"real": {"groups": groups, "fp_per_frame": 1.0, "score_thresh": 0.3}}
+
+    for step, (v, p) in {1: (0.9, 0.2), 2: (0.8, 0.5), 3: (0.95, 0.3)}.items():
+        (tmp_path / f"step_{step:06d}.pt").write_bytes(b"")  # cached results below: never loaded
+        (tmp_path / f"step_{step:06d}_av1-val.json").write_text(json.dumps(real(v, p)))
+    assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path"]) == 0
+    assert capsys.readouterr().out.strip().endswith("step_000002.pt")
+    with pytest.raises(SystemExit, match="real validation"):
+        choose(["--run", str(tmp_path), "--data", "sim:val"])
