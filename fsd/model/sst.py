@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsd.config import EncoderConfig
-from fsd.ops.window import TokenGroups, bucket_groups, flat_groups, window_partition
+from fsd.ops.window import TokenGroups, bucket_groups, flat_groups, split_by_length, window_partition
 
 
 def sine_position_encoding(in_window_xy: Tensor, window: tuple[int, int], channels: int) -> Tensor:
@@ -104,7 +104,8 @@ class SparseWindowEncoder(nn.Module):
         pos = sine_position_encoding(part.in_window_xy, self.cfg.window, self.cfg.d_model)  # [V, C]
         if self.cfg.grouping == "bucket":
             return bucket_groups(part, self.cfg.buckets), pos
-        return [flat_groups(part, voxel_coords[:, 0], self.cfg.flat_group, y_major, self.cfg.flat_block)], pos
+        groups = flat_groups(part, voxel_coords[:, 0], self.cfg.flat_group, y_major, self.cfg.flat_block)
+        return split_by_length(groups), pos
 
     def forward(self, voxel_feats: Tensor, voxel_coords: Tensor) -> Tensor:
         """voxel_feats [V, C_in], voxel_coords [V, 4] (batch, ix, iy, iz) -> [V, d_model]."""

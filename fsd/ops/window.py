@@ -122,3 +122,23 @@ def flat_groups(
     index = torch.full((int(groups_per_seq.sum()), group_size), num_tokens, dtype=torch.long, device=device)
     index[gid, rank % group_size] = order  # [G, L]
     return TokenGroups(index=index, valid_mask=index < num_tokens)
+
+
+def split_by_length(groups: TokenGroups, lengths: tuple[int, ...] = (8, 16, 32)) -> list[TokenGroups]:
+    """Flat groups [G, L] regrouped by how many real tokens they hold: one TokenGroups per length class, each
+    cut to the shortest of ``lengths`` (or L) that holds its groups' tokens.
+
+    Real tokens fill a flat group from its first column, so cutting padding columns off changes nothing that
+    attention computes (padding keys are masked anyway), only the padded work: with groups cut per window,
+    most groups are a window's few voxels in a row of 64.
+    """
+    count = groups.valid_mask.sum(dim=1)  # [G]
+    full = groups.index.shape[1]
+    out = []
+    lower = 0
+    for length in (*(n for n in sorted(lengths) if n < full), full):
+        sel = torch.nonzero((count > lower) & (count <= length)).flatten()
+        if len(sel):
+            out.append(TokenGroups(groups.index[sel, :length], groups.valid_mask[sel, :length]))
+        lower = length
+    return out

@@ -93,3 +93,25 @@ def test_flat_groups_cut_per_block_are_local():
     assert _groups_as_sets(torch.cat([extra, coords]), 0) != _groups_as_sets(coords, 0)
     before, after = _groups_as_sets(coords, 0), _groups_as_sets(torch.cat([extra, coords]), 0)
     assert len(outside(before) ^ outside(after)) > 10  # per-sample cuts: the change spreads far
+
+
+def test_split_by_length_drops_padding_and_changes_no_output():
+    from fsd.ops.window import flat_groups, split_by_length, window_partition
+
+    torch.manual_seed(7)
+    xy = torch.unique(torch.randint(0, 96, (700, 2)), dim=0)  # sparse: most windows hold a few voxels
+    coords = torch.cat([torch.zeros(len(xy), 1).long(), xy, torch.zeros(len(xy), 1).long()], 1)
+    part = window_partition(coords, (12, 12), False)
+    flat = flat_groups(part, coords[:, 0], 64, False, 1)
+    split = split_by_length(flat, (8, 16, 32))
+    widths = [g.index.shape[1] for g in split]
+    assert widths == sorted(widths) and set(widths) <= {8, 16, 32, 64}
+    real = torch.cat([g.index[g.valid_mask] for g in split])
+    assert torch.equal(torch.sort(real).values, torch.arange(len(coords)))  # every token once
+    assert sum(g.index.numel() for g in split) < flat.index.numel() / 2  # most of the padding is gone
+    layer = WindowAttentionLayer(32, 4, 64, 0.0).eval()
+    x, pos = torch.randn(len(coords), 32), torch.randn(len(coords), 32)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            layer.attend(x, pos, split), layer.attend(x, pos, [flat]), atol=1e-5, rtol=1e-5
+        )
