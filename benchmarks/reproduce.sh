@@ -66,13 +66,14 @@ $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --report 0.3,0.4,0.5,
 $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --data sim:test --frames 200 --json docs/metrics/fsd_sim_test.json
+$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
+  --json docs/metrics/fsd_sim_test.json
+$BIN/fsd eval --checkpoint runs/cpu_edfe6d9.pt --precision fp32 --data sim:test --frames 200 \
+  --json docs/metrics/fsd_sim_test_edfe6d9_fp32.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 8 \
   --json docs/metrics/fsd_sim_test_smoke.json
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
   --json docs/metrics/fsd_nogc_sim_test.json
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
-  --json docs/metrics/fsd_sim_test_fp32.json
 $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
 $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt,benchmarks/weights/dense_cpu.pt \
   --json docs/metrics/real_frames.json

@@ -5,10 +5,11 @@ measured the 8 smoke frames identical (max difference 0.0000) on the AMX box wit
 with ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 and with default/SSE41, each at 1 and 2 threads
 (docs/BENCHMARKS.md). The tolerance of 0.005 leaves room for kernel reorderings of other torch builds.
 
-bf16 is checked for equivalence with fp32, not against committed numbers: on the same 8 frames bf16 moved
-the per-class APs by at most 0.0004 where it is native (AMX), 0.021 under the AVX2 kernels and 0.018 under
-the default ones (both emulated), so BF16_TOLERANCE is 0.04. The vehicle-length buckets are left out of that
-check: the longest holds 3 vehicles, and one box more or less moves it by 0.083.
+bf16 is checked for equivalence with fp32, not against committed numbers, on the classes with at least 20
+boxes in the 8 frames (car, pedestrian, cyclist): there bf16 moved the shipped weights' APs by at most 0.015
+where it is native (AMX), 0.010 under the AVX2 kernels and 0.014 under the default ones (both emulated), so
+BF16_TOLERANCE is 0.04. Trucks (12 boxes), buses (6) and the vehicle-length buckets are left out: one box more
+or less moves them by 0.08-0.09.
 
 The smoke file (8 test frames) runs in the default suite; the full table is a slow test.
 """
@@ -68,7 +69,9 @@ def test_bf16_inference_matches_fp32_within_tolerance():
     result, _ = run_eval(str(WEIGHTS), committed["data"], committed["num_frames"], precision="bf16")
     assert result["precision"] == "bf16"
     got, want = _aps(result), _aps(committed)
-    want = {k: v for k, v in want.items() if not k.startswith("length")}
+    big = {name for name, cls in committed["classes"].items() if cls["num_gt"] >= 20}
+    want = {k: v for k, v in want.items() if k.split()[0] in big}
+    assert {k.split()[0] for k in want} == {"car", "pedestrian", "cyclist"}
     worst = max(want, key=lambda k: abs(got[k] - want[k]))
     assert abs(got[worst] - want[worst]) <= BF16_TOLERANCE, (worst, got[worst], want[worst])
 
@@ -83,3 +86,22 @@ def test_metrics_json_records_the_machine():
 @pytest.mark.slow
 def test_shipped_weights_reproduce_committed_table():
     _check(ROOT / "docs" / "metrics" / "fsd_sim_test.json")
+
+
+REAL = ROOT.parent / "shared" / "data" / "real" / "argoverse1"
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="the real Argoverse 1 log is not beside the repository")
+def test_shipped_weights_on_real_validation_sweeps():
+    """The shipped weights were chosen on av1-val (docs/TRAINING.md); on its first 4 sweeps (fp32) they gave
+    vehicle 0.906, pedestrian 0.705, 1.5 false positives per frame at their reporting score 0.5."""
+    import torch
+
+    ckpt = torch.load(WEIGHTS, map_location="cpu", weights_only=False)
+    assert ckpt["inference_tuned"]["real"]["split"].startswith("av1-val:")
+    result, _ = run_eval(str(WEIGHTS), f"av1-val:{REAL}", 4, precision="fp32", stability=False)
+    real = result["real"]
+    assert real["score_thresh"] == ckpt["config"]["test"]["report_thresh"] == 0.5
+    assert real["groups"]["vehicle"]["ap"] == pytest.approx(0.906, abs=0.01)
+    assert real["groups"]["pedestrian"]["ap"] == pytest.approx(0.705, abs=0.01)
+    assert real["fp_per_frame"] <= 2.0
