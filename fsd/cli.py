@@ -176,6 +176,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="pcd/npy/bin: keep the file's frame instead of estimating the ground plane and sensor height",
     )
 
+    sa = sub.add_parser(
+        "sample",
+        help="write a simulated LiDAR scan to try the other commands on",
+        description="Writes one simulated scan as a raw float32 x, y, z, intensity .bin in the sensor's own "
+        "frame (origin at the sensor, as a real driver records it) and prints where its labelled objects are.",
+    )
+    sa.add_argument("--out", required=True, help="the .bin file to write")
+    sa.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    sa.add_argument(
+        "--sensor",
+        default="hdl64",
+        choices=["vlp32", "hdl64", "os128", "hdl32"],
+        help="sensor style (default hdl64)",
+    )
+
     be = sub.add_parser("bench", help="latency and range benchmarks")
     bsub = be.add_subparsers(dest="bench", metavar="BENCHMARK", title="benchmarks")
     la = bsub.add_parser("latency", help="per-stage latency of one model on one cloud")
@@ -284,6 +299,11 @@ def _main(argv: list[str]) -> int:
         print(table)
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))
+        return 0
+    if args.command == "sample":
+        from fsd.tasks import write_sample
+
+        print(write_sample(args.out, args.seed, args.sensor))
         return 0
     if args.command == "detect":
         from fsd.tasks import detect_files

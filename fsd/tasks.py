@@ -434,3 +434,36 @@ def mount_json(mount) -> dict:
         "num_clouds": mount.num_clouds,
         "canonical_from_sensor": [[round(float(v), 6) for v in row] for row in mount.canonical_from_sensor],
     }
+
+
+def write_sample(out: str | Path, seed: int = 0, sensor: str = "hdl64") -> str:
+    """`fsd sample`: one simulated scan (SimConfig.training() scene at native resolution, the given sensor style) as a
+    float32 [N, 4] .bin in the sensor frame (z measured from the sensor, as a driver records it). Returns a
+    summary of what was written and where its labelled objects are."""
+    from typing import cast
+
+    import numpy as np
+
+    from fsd.errors import UserError
+    from fsd.sim import SimConfig
+    from fsd.sim.config import SensorStyle
+    from fsd.sim.simulate import simulate
+    from fsd.structures import CLASS_NAMES
+
+    path = Path(out)
+    if path.suffix != ".bin":
+        raise UserError(f"--out {out}: the sample is written as a raw .bin (x, y, z, intensity float32)")
+    if not path.parent.is_dir():
+        raise UserError(f"--out {out}: no such folder {path.parent}")
+    cfg = replace(SimConfig.training(), sensor=cast(SensorStyle, sensor), max_rays=None)
+    sim = simulate(seed, cfg)
+    height = float(sim.sensor.origin[2])
+    points = sim.frame.points.copy()
+    points[:, 2] -= height  # sensor frame: the ground lies `height` metres below the origin
+    points.astype("<f4").tofile(path)
+    counts = np.bincount(sim.frame.labels[sim.frame.labels >= 0], minlength=len(CLASS_NAMES))
+    objects = ", ".join(f"{n} {name}" for name, n in zip(CLASS_NAMES, counts, strict=True) if n)
+    return (
+        f"wrote {path}: {len(points)} points of a simulated {sensor} scan {height:.2f} m above the ground "
+        f"(seed {seed}; {objects} labelled). Try: fsd detect --input {path} --png bev.png"
+    )
