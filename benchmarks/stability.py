@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from fsd.data.readers import read_frame  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
+from fsd.evaluate import kept_boxes  # noqa: E402
 from fsd.model.sst import SparseWindowEncoder  # noqa: E402
 from fsd.structures import transform_points  # noqa: E402
 
@@ -40,17 +41,6 @@ def real_scans() -> list[tuple[str, Path]]:
     out += [("nuscenes", NUS)] if NUS.exists() else []
     out += [(f"av2/{p.stem[-6:]}", p) for p in sorted(AV2_LIDAR.glob("*.feather"))]
     return out
-
-
-def kept(a, b, score: float) -> tuple[int, int]:
-    """(boxes of a with a box of b within 0.2 m, boxes of a), both at score >= score."""
-    boxes_a, boxes_b = a.boxes[a.scores >= score], b.boxes[b.scores >= score]
-    if len(boxes_a) == 0:
-        return 0, 0
-    if len(boxes_b) == 0:
-        return 0, len(boxes_a)
-    dist = np.linalg.norm(boxes_a[:, None, :3] - boxes_b[None, :, :3], axis=2).min(axis=1)
-    return int((dist <= 0.2).sum()), len(boxes_a)
 
 
 def rigid(shift_x: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
@@ -108,13 +98,15 @@ def main(argv: list[str] | None = None) -> int:
             lifted[:, 2] += args.lift
             extra = [transform_points(ref.points, motions[name]) for name in rigid_rows]
             a, b, c, *rest = det.predict([ref.points, lifted, auto.points, *extra])
-            lift.append(kept(a, b, args.score))
+            lift.append(kept_boxes(a, b, args.score))
             a_s = a.transformed(ref.sensor_from_canonical)
             c_s = c.transformed(auto.sensor_from_canonical)
-            mount.append(kept(a_s, c_s, args.score))
+            mount.append(kept_boxes(a_s, c_s, args.score))
             counts.append((int((c.scores >= args.score).sum()), int((a.scores >= args.score).sum())))
             for name, d in zip(rigid_rows, rest, strict=True):
-                rigid_rows[name].append(kept(a, d.transformed(np.linalg.inv(motions[name])), args.score))
+                rigid_rows[name].append(
+                    kept_boxes(a, d.transformed(np.linalg.inv(motions[name])), args.score)
+                )
         table = [(f"lift {args.lift * 100:g} cm", lift), ("estimated mount", mount), *rigid_rows.items()]
         for name, rows in table:
             cells = [f"{k}/{n}" for k, n in rows]

@@ -60,12 +60,12 @@ def split_output(out: FSDOutput, batch_size: int, class_names: tuple[str, ...]) 
 class Detector:
     """A ready, eval-mode FSD with numpy in and `Detections` out.
 
-        On a CPU with several torch threads, a batch of clouds is run as `lanes` concurrent sub-batches, each with
-        an equal share of the threads (sample parallelism): the model's work is per point, and most of its kernels
-        are too small to keep several threads busy, so whole clouds in parallel use the cores better than the
-        threads of one kernel. Every cloud gets the same detections as alone: on CPU each cloud has its own forward
+    On a CPU with several torch threads, a batch of clouds is run as `lanes` concurrent sub-batches, each with
+    an equal share of the threads (sample parallelism): the model's work is per point, and most of its kernels
+    are too small to keep several threads busy, so whole clouds in parallel use the cores better than the
+    threads of one kernel. Every cloud gets the same detections as alone: on CPU each cloud has its own forward
     (see _predict_batch), so its boxes do not depend on the batch, the lanes or the thread count.
-        lanes=None picks min(clouds, threads) on CPU and 1 elsewhere; lanes=1 turns it off.
+    lanes=None picks min(clouds, threads) on CPU and 1 elsewhere; lanes=1 turns it off.
     """
 
     def __init__(

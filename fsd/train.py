@@ -277,18 +277,23 @@ def train(
             if step % tcfg.ckpt_every == 0 or step == tcfg.steps or step == stop_after:
                 _save_state(last, model, opt, sched, scaler, step, preset_name, tcfg)
                 if tcfg.keep_checkpoints:  # a loadable snapshot per checkpoint, to choose on validation
-                    extra = {"step": step, "total_steps": step + tcfg.step_offset, "train": asdict(tcfg)}
-                    save_checkpoint(out / f"step_{step:06d}.pt", model, preset_name, extra)
+                    save_checkpoint(
+                        out / f"step_{step:06d}.pt", model, preset_name, _weights_extra(step, tcfg)
+                    )
         if stop_after is not None and step >= stop_after:
             break
     if rank == 0:
         sys.stderr.write("\n") if progress else None
         if step >= tcfg.steps:
-            extra = {"step": step, "total_steps": step + tcfg.step_offset, "train": asdict(tcfg)}
-            save_checkpoint(out / "model.pt", model, preset_name, extra)
+            save_checkpoint(out / "model.pt", model, preset_name, _weights_extra(step, tcfg))
     if distributed:
         torch.distributed.destroy_process_group()
     return out / "model.pt" if step >= tcfg.steps else last
+
+
+def _weights_extra(step: int, tcfg: TrainConfig) -> dict:
+    """What a weights-only checkpoint (model.pt, step_NNNNNN.pt) records besides the model."""
+    return {"step": step, "total_steps": step + tcfg.step_offset, "train": asdict(tcfg)}
 
 
 def _save_state(path: Path, model, opt, sched, scaler, step: int, preset: str, tcfg: TrainConfig) -> None:

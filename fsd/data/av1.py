@@ -13,8 +13,8 @@ TRAILER, ON_ROAD_OBSTACLE, OTHER_MOVER and the BICYCLE / MOTORCYCLE vehicle boxe
 labelled apart, as in AV2). Argoverse labels only objects near the drivable area, so a detection far
 from every label may be a real, unlabelled object (see fsd.evaluate's false-positive rule).
 
-The labels carry no point counts: ``num_points`` is counted here with the box convention of the rest of
-the project (a point is inside when it lies within the box's half extents after turning by -yaw).
+The labels carry no point counts: ``num_points`` is counted here with the project's points-in-box test
+(fsd.sim.simulate.points_in_boxes, as the augmentation counts them).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from fsd.data.raw import GroundOffset, make_frame, normalise_intensity, resolve_mount
+from fsd.sim.simulate import points_in_boxes
 from fsd.structures import CLASS_NAMES, Frame
 
 #: Height of the egovehicle origin (rear axle) above the ground in metres: the median over the 79 shipped
@@ -104,20 +105,6 @@ def av1_sweep_timestamps(log_dir: Path) -> list[int]:
     return sorted(int(p.stem[3:]) for p in lidar_dir.glob("PC_*.ply") if p.stem[3:].isdigit())
 
 
-def count_points_in_boxes(xyz: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Points [N, 3] inside each box [M, 7] (centre, l, w, h, yaw), counted per box: [M] int64."""
-    counts = np.zeros(len(boxes), np.int64)
-    for i, (x, y, z, dx, dy, dz, yaw) in enumerate(np.asarray(boxes, np.float64)):
-        near = np.abs(xyz[:, 2] - z) <= dz / 2
-        reach = np.hypot(dx, dy) / 2
-        near &= (np.abs(xyz[:, 0] - x) <= reach) & (np.abs(xyz[:, 1] - y) <= reach)
-        d = xyz[near, :2] - (x, y)
-        c, s = np.cos(yaw), np.sin(yaw)
-        u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
-        counts[i] = int(((np.abs(u) <= dx / 2) & (np.abs(v) <= dy / 2)).sum())
-    return counts
-
-
 def read_av1_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Boxes [M, 7] (egovehicle frame, gravity centre) and labels [M] of one per-sweep label JSON."""
     rows = json.loads(Path(path).read_text())
@@ -164,7 +151,7 @@ def read_av1_sweep(
     boxes, labels = np.zeros((0, 7)), np.zeros(0, np.int64)
     if label_file.is_file():
         boxes, labels = read_av1_labels(label_file)
-    counts = count_points_in_boxes(xyz, boxes)
+    counts = points_in_boxes(xyz, boxes).sum(axis=0).astype(np.int64)
     mount = resolve_mount(ground_z_offset, AV1_GROUND_Z_OFFSET, pts)
     name = f"av1/{log_dir.name}/{int(timestamp_ns)}"
     return make_frame(pts, boxes, labels, mount, name, counts)
