@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     presets = {
         "training": SimConfig.training(),
-        "native": replace(SimConfig.training(), max_rays=None),
+        "native": SimConfig.native(),
         "benchmark": SimConfig.benchmark(),
     }
     sources: list[tuple[str, list[Frame]]] = []

@@ -99,11 +99,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="augmentation: roll and pitch of each training cloud, N(0, this) degrees (default 0: off)",
     )
     tr.add_argument(
+        "--sim",
+        choices=["training", "native"],
+        default="training",
+        help="simulated training world: training (small frames: rays capped at 45k, 60 m, no street clutter) or "
+        "native (each sensor style at its native resolution, rays to 120 m, objects to 80 m, street clutter on, "
+        "twin VLP-32C style; SimConfig.native). Default: training",
+    )
+    tr.add_argument(
         "--street-clutter",
         type=float,
-        default=0.0,
+        default=None,
         help="simulator: amount of extra street clutter in the training world (hedges, vegetation blobs, low "
-        "walls, bins, cabinets, pillars; SimConfig.street_clutter; default 0: off, 1: the trained amount)",
+        "walls, bins, cabinets, pillars; SimConfig.street_clutter; 0: off, 1: the trained amount; default: the "
+        "--sim world's own, 0 for training and 1 for native)",
     )
     tr.add_argument("--device", default="cpu", help=DEVICE_HELP)
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
@@ -187,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     sa.add_argument(
         "--sensor",
         default="hdl64",
-        choices=["vlp32", "hdl64", "os128", "hdl32"],
+        choices=["vlp32", "hdl64", "os128", "hdl32", "vlp32x2"],
         help="sensor style (default hdl64)",
     )
 

@@ -60,9 +60,18 @@ def run_train(args):
     tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
-    clutter = getattr(args, "street_clutter", 0.0) or 0.0
+    from fsd.sim import SimConfig
+
+    sim_name = getattr(args, "sim", "training") or "training"
+    if sim_name not in ("training", "native"):
+        raise SystemExit(f"--sim {sim_name!r}: expected training or native")
+    sim_cfg = SimConfig.training() if sim_name == "training" else SimConfig.native()
+    clutter = getattr(args, "street_clutter", None)
+    if clutter is None:
+        clutter = sim_cfg.street_clutter
     if clutter < 0:
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
+    sim_cfg = replace(sim_cfg, street_clutter=clutter)
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -80,15 +89,13 @@ def run_train(args):
             "preset": args.preset,
             "variant": args.variant or cfg.variant,
             "tilt_deg": tilt_deg,
+            "sim": sim_name,
             "street_clutter": clutter,
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,
             "trans_xy": trans_xy,
         },
     )
-    from fsd.sim import SimConfig
-
-    sim_cfg = replace(SimConfig.training(), street_clutter=clutter)
     source = SimTrainSource(
         args.num_frames,
         sim_cfg=sim_cfg,

@@ -2,7 +2,8 @@
 
 Every field is a distribution the simulator samples per frame under the frame's seed; a value that
 should be fixed is given as a degenerate range ``(v, v)``. Presets (class methods) name the configs the
-project uses: :meth:`SimConfig.training` (small, CPU-trainable frames) and :meth:`SimConfig.benchmark`
+project uses: :meth:`SimConfig.training` (small, CPU-trainable frames), :meth:`SimConfig.native` (training
+scenes at the sensors' native resolution and range) and :meth:`SimConfig.benchmark`
 (200 m scenes of about 100k points).
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-SensorStyle = Literal["random", "vlp32", "hdl64", "os128", "hdl32"]
+SensorStyle = Literal["random", "vlp32", "hdl64", "os128", "hdl32", "vlp32x2"]
 Range = tuple[float, float]
 IntRange = tuple[int, int]
 
@@ -31,10 +32,12 @@ class SimConfig:
     # Sensor style: "random" draws one of the named styles per frame; the others force it.
     # vlp32: Velodyne VLP-32C-like non-uniform -25..+15 deg (Argoverse 2 style);
     # hdl64: HDL-64E-like -24.9..+2 deg (KITTI style); os128: 128 beams -25..+15 deg;
-    # hdl32: HDL-32E-like -30.7..+10.7 deg, ~1084 azimuth steps (nuScenes style).
+    # hdl32: HDL-32E-like -30.7..+10.7 deg, ~1084 azimuth steps (nuScenes style);
+    # vlp32x2: two stacked VLP-32C, 64 beams interleaved around the horizon (Argoverse 1 and 2 style).
     sensor: SensorStyle = "random"
-    # Probabilities of vlp32, hdl64, os128, hdl32 when sensor == "random".
-    style_probs: tuple[float, float, float, float] = (0.3, 0.3, 0.2, 0.2)
+    # Probabilities of vlp32, hdl64, os128, hdl32 (and vlp32x2, when a fifth value is given) when
+    # sensor == "random".
+    style_probs: tuple[float, ...] = (0.3, 0.3, 0.2, 0.2)
     # Sensor mounting height above the ground below it.
     mount_height_m: Range = (1.6, 2.0)
     # Azimuth steps per revolution; None uses the style's own range (vlp32 1024-2048, hdl64 1800-2100,
@@ -98,6 +101,23 @@ class SimConfig:
             num_pedestrians=(3, 10),
             num_cyclists=(1, 4),
             num_trailers=(0, 1),
+        )
+
+    @staticmethod
+    def native() -> SimConfig:
+        """Training scenes as real sensors see them: each style's native resolution (no ray cap; an HDL-64
+        style gives about 100-130k points), rays to 120 m, objects out to 80 m, street clutter on."""
+        return replace(
+            SimConfig.training(),
+            scene_range_m=80.0,
+            max_range_m=120.0,
+            max_rays=None,
+            num_cars=(10, 24),
+            num_trucks=(0, 3),
+            num_pedestrians=(4, 14),
+            num_cyclists=(1, 5),
+            street_clutter=1.0,
+            style_probs=(0.2, 0.25, 0.15, 0.1, 0.3),
         )
 
     @staticmethod

@@ -20,15 +20,27 @@ OS128_ELEVATIONS_DEG = np.linspace(-25.0, 15.0, 128)
 #: HDL-32E-like table (nuScenes LIDAR_TOP): uniform -30.67..+10.67 deg.
 HDL32_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)
 
-STYLES: tuple[str, ...] = ("vlp32", "hdl64", "os128", "hdl32")
+#: Two stacked VLP-32C (Argoverse 1 and 2): the second sensor's beams fall half a step (0.17 deg) above the
+#: first's, so the 64 beams interleave around the horizon.
+VLP32X2_ELEVATIONS_DEG = np.sort(np.concatenate([VLP32_ELEVATIONS_DEG, VLP32_ELEVATIONS_DEG + 0.17]))
+
+#: Styles in the order of SimConfig.style_probs (a 4-value style_probs draws among the first four only).
+STYLES: tuple[str, ...] = ("vlp32", "hdl64", "os128", "hdl32", "vlp32x2")
 _TABLES = {
     "vlp32": VLP32_ELEVATIONS_DEG,
     "hdl64": HDL64_ELEVATIONS_DEG,
     "os128": OS128_ELEVATIONS_DEG,
     "hdl32": HDL32_ELEVATIONS_DEG,
+    "vlp32x2": VLP32X2_ELEVATIONS_DEG,
 }
 #: Native azimuth steps per revolution (inclusive integer range) of each style.
-_AZIMUTH_STEPS = {"vlp32": (1024, 2048), "hdl64": (1800, 2100), "os128": (1024, 2048), "hdl32": (1000, 1200)}
+_AZIMUTH_STEPS = {
+    "vlp32": (1024, 2048),
+    "hdl64": (1800, 2100),
+    "os128": (1024, 2048),
+    "hdl32": (1000, 1200),
+    "vlp32x2": (1024, 2048),
+}
 
 
 @dataclass(frozen=True)
@@ -86,7 +98,9 @@ def sample_sensor(rng: np.random.Generator, cfg: SimConfig) -> SensorSetup:
     """Draw one frame's sensor from the config's distributions."""
     if cfg.sensor == "random":
         probs = np.asarray(cfg.style_probs, dtype=np.float64)
-        style = STYLES[int(rng.choice(len(STYLES), p=probs / probs.sum()))]
+        if not 1 <= len(probs) <= len(STYLES):
+            raise ValueError(f"style_probs: {len(probs)} values for {len(STYLES)} styles {STYLES}")
+        style = STYLES[int(rng.choice(len(probs), p=probs / probs.sum()))]
     else:
         style = cfg.sensor
     table = np.deg2rad(_TABLES[style])

@@ -79,7 +79,13 @@ def test_rects_overlap_matches_shapely():
 
 @pytest.mark.parametrize(
     "style, beams, lo, hi",
-    [("vlp32", 32, -25, 15), ("hdl64", 64, -24.9, 2), ("os128", 128, -25, 15), ("hdl32", 32, -30.67, 10.67)],
+    [
+        ("vlp32", 32, -25, 15),
+        ("hdl64", 64, -24.9, 2),
+        ("os128", 128, -25, 15),
+        ("hdl32", 32, -30.67, 10.67),
+        ("vlp32x2", 64, -25, 15.17),
+    ],
 )
 def test_sensor_presets(style, beams, lo, hi):
     s = sample_sensor(np.random.default_rng(0), SimConfig().with_sensor(style))
@@ -95,6 +101,28 @@ def test_random_sensor_varies_across_seeds():
     heights = {round(sample_sensor(np.random.default_rng(i), SimConfig()).mount_height, 3) for i in range(10)}
     assert styles == {"vlp32", "hdl64", "os128", "hdl32"}
     assert len(heights) == 10
+
+
+def test_five_style_probs_draw_the_twin_vlp32_and_four_keep_the_old_draws():
+    four = [sample_sensor(np.random.default_rng(i), SimConfig()) for i in range(40)]
+    five = SimConfig(style_probs=(0.3, 0.3, 0.2, 0.2, 0.0))
+    assert [sample_sensor(np.random.default_rng(i), five).style for i in range(40)] == [s.style for s in four]
+    twin = SimConfig(style_probs=(0.0, 0.0, 0.0, 0.0, 1.0))
+    assert sample_sensor(np.random.default_rng(0), twin).style == "vlp32x2"
+    with pytest.raises(ValueError, match="style_probs"):
+        sample_sensor(np.random.default_rng(0), SimConfig(style_probs=(0.2,) * 6))
+
+
+def test_native_preset_has_real_density_range_and_clutter():
+    cfg = SimConfig.native()
+    assert cfg.max_rays is None and cfg.max_range_m >= 120 and cfg.street_clutter > 0
+    ped_points = []
+    for seed in range(1, 4):
+        f = simulate_frame(seed, replace(cfg, sensor="hdl64"))
+        assert len(f.points) >= 80_000  # an HDL-64 sweep has 100-130k points (KITTI: about 120k)
+        ped = (f.labels == CLASS_NAMES.index("pedestrian")) & (np.hypot(f.boxes[:, 0], f.boxes[:, 1]) < 25)
+        ped_points += list(f.num_points[ped])
+    assert len(ped_points) >= 3 and np.median(ped_points) >= 20  # the 45k-ray training preset gives about 12
 
 
 def test_max_rays_caps_density():
