@@ -1,9 +1,12 @@
 # Two commands do all set-up on a fresh machine: `make demo` and `make test`.
 PYTHON ?= python3
 VENV ?= .venv
-# This platform has a CPU wheel of torch 2.13.0 on local disk. On a CUDA machine override, e.g.
-#   make demo TORCH_SPEC="torch==2.13.0" PIP_TORCH_ARGS="--index-url https://download.pytorch.org/whl/cu126"
+# torch is the CPU build by default: a torch wheel in pip's find-links folder (an offline box with a local
+# wheel) is taken first, with no network; otherwise it comes from the official CPU wheel index, so a laptop
+# does not pull plain PyPI's CUDA build (several GB). On a CUDA machine name the wheel index, e.g.
+#   make demo PIP_TORCH_ARGS="--index-url https://download.pytorch.org/whl/cu126"
 TORCH_SPEC ?= torch==2.13.0
+TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
 PIP_TORCH_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -13,7 +16,14 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet $(PIP_TORCH_ARGS) "$(TORCH_SPEC)"
+	if [ -n "$(PIP_TORCH_ARGS)" ]; then \
+	  $(BIN)/python -m pip install --quiet $(PIP_TORCH_ARGS) "$(TORCH_SPEC)"; \
+	elif $(BIN)/python -m pip install --quiet --no-index --no-deps "$(TORCH_SPEC)" 2>/dev/null; then \
+	  echo "torch: the local wheel in pip's find-links"; $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"; \
+	else \
+	  echo "torch: CPU build from $(TORCH_CPU_INDEX)"; \
+	  $(BIN)/python -m pip install --quiet --index-url "$(TORCH_CPU_INDEX)" "$(TORCH_SPEC)"; \
+	fi
 	$(BIN)/python -m pip install --quiet -e ".[dev,data]"
 	touch $(STAMP)
 
