@@ -189,9 +189,19 @@ def build_parser() -> argparse.ArgumentParser:
     health.add_argument("--json", action="store_true", help="print the full HealthV1 JSON")
 
     demo = sub.add_parser("demo", help="worker + simulated publisher + echo in one command, then a summary")
-    demo.add_argument("--frames", type=int, default=30, help="sweeps per sensor to publish")
+    demo.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="sweeps per sensor to publish (default: about 20 s at the rate)",
+    )
     demo.add_argument("--sensors", type=int, default=1, help="number of simulated sensors")
-    demo.add_argument("--rate", type=float, default=10.0, help="sweeps per second per sensor")
+    demo.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="sweeps per second per sensor (default: sized to this machine from a timed sweep, at most 10)",
+    )
     demo.add_argument(
         "--checkpoint",
         default="cpu",

@@ -1,14 +1,16 @@
-"""``fsd-service demo``: a worker process, a simulated publisher and an echo, then a summary.
+"""``fsd-service demo``: a worker process, a simulated publisher and a live table, then a summary.
 
 Everything runs on embedded defaults on loopback: the worker is a child process (``python -m service.cli
-run``) listening on a free 127.0.0.1 port with multicast scouting off; this process publishes simulated
-sweeps to it, listens to its outputs, stops it with SIGTERM once every sweep is accounted for, and prints
-frames in/out, drops, detections per class and latency percentiles.
+run``) listening on a free 127.0.0.1 port with multicast scouting off. This process simulates LiDAR sweeps,
+sends two per sensor to measure the model's time on this machine, then publishes at a rate the machine can
+keep up with (unless --rate is given), prints one row per detections message under a header, stops the
+worker with SIGTERM once every sweep is accounted for, and prints a summary that says what the numbers mean.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import socket
@@ -23,8 +25,37 @@ import numpy as np
 import zenoh
 
 from service.settings import ClientSettings, StartupError, load_client_settings
-from service.tools import OutputListener, format_detections, publish_clouds, query_health, sim_frames
+from service.tools import (
+    DETECTIONS_HEADER,
+    DetectionPairs,
+    OutputListener,
+    format_detections,
+    publish_clouds,
+    query_health,
+    sim_frames,
+)
 from service.transport import open_session
+
+#: Distinct simulated sweeps per sensor; the publisher replays them in a loop.
+SIM_SWEEPS = 8
+#: How long the sized demo publishes (seconds), and the share of the worker's time it may fill.
+DEMO_SECONDS = 20.0
+DEMO_LOAD = 0.8
+
+
+def plan_rate(infer_ms: float, num_sensors: int, max_rate_hz: float = 10.0) -> float:
+    """A publish rate per sensor (Hz) that keeps the worker about DEMO_LOAD busy: half-Hz steps, 0.1 Hz least."""
+    rate = DEMO_LOAD * 1000.0 / (max(infer_ms, 1.0) * max(num_sensors, 1))
+    if rate >= 1.0:
+        rate = math.floor(rate * 2.0) / 2.0
+    else:
+        rate = max(0.1, math.floor(rate * 10.0) / 10.0)
+    return float(min(max_rate_hz, rate))
+
+
+def plan_frames(rate_hz: float, seconds: float = DEMO_SECONDS) -> int:
+    """Sweeps per sensor that fill about ``seconds`` at ``rate_hz``: at least 5, at most 300."""
+    return int(min(300, max(5, round(rate_hz * seconds))))
 
 
 def free_port() -> int:
@@ -48,30 +79,45 @@ class DemoSummary:
     service_ms: list[float] = field(default_factory=list)
     worker_exit: int | None = None
     model: str = ""
+    rate_hz: float = 0.0
+    rate_why: str = ""
 
     def lines(self) -> list[str]:
         def pct(values: list[float], q: float) -> str:
             return f"{np.percentile(values, q):.1f}" if values else "-"
 
         classes = ", ".join(f"{k} {v}" for k, v in sorted(self.per_class.items())) or "none"
-        return [
+        lines = [
             "== fsd-service demo summary ==",
             f"model            {self.model}",
+            f"published        {self.rate_hz:g} Hz per sensor ({self.rate_why})",
             f"frames in        {self.frames_in}",
             f"frames out       {self.frames_out}",
             f"dropped          {self.dropped} (latest-wins), rejected {self.rejected}",
-            f"detections       {sum(self.per_class.values())} ({classes})",
+            f"detections       {sum(self.per_class.values())} ({classes}; boxes scored >= the model's default)",
             f"age ms           p50 {pct(self.age_ms, 50)}  p99 {pct(self.age_ms, 99)}  (stamp -> published)",
             f"inference ms     p50 {pct(self.infer_ms, 50)}  p99 {pct(self.infer_ms, 99)}",
             f"service ms       p50 {pct(self.service_ms, 50)}  p99 {pct(self.service_ms, 99)}  (received -> published)",
             f"worker exit code {self.worker_exit}",
         ]
+        if self.dropped:
+            lines.append(
+                f"note: {self.dropped} sweeps were dropped on purpose. When sweeps arrive faster than the model "
+                "runs, the worker keeps only each sensor's newest one (latest-wins), so detections stay fresh "
+                "instead of queueing. To drop fewer: publish slower (--rate), use smaller clouds "
+                "(--max-points), or run on a GPU (--device cuda)."
+            )
+        if self.infer_ms:
+            p50 = float(np.percentile(self.infer_ms, 50))
+            verdict = "keeps up with" if p50 <= 100.0 else "cannot keep up with"
+            lines.append(f"note: at {p50:.0f} ms per sweep this machine {verdict} one 10 Hz LiDAR.")
+        return lines
 
 
 def run_demo(
-    frames: int = 30,
+    frames: int | None = None,
     num_sensors: int = 1,
-    rate_hz: float = 10.0,
+    rate_hz: float | None = None,
     checkpoint: str = "cpu",
     device: str = "cpu",
     max_points: int | None = None,
@@ -83,7 +129,9 @@ def run_demo(
 ) -> int:
     """Run the demo; prints the summary and returns 0 when detections came back and the worker exited 0.
 
-    view_port: also serve the Foxglove live view (service/view.py) on this port while the demo runs.
+    frames / rate_hz: sweeps per sensor and publish rate; None sizes them to this machine (one sweep per
+    sensor is timed first, then plan_rate and plan_frames). view_port: also serve the Foxglove live view
+    (service/view.py) on this port while the demo runs.
     """
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -92,8 +140,15 @@ def run_demo(
     cmd += ["--checkpoint", checkpoint, "--device", device, *extra_worker_args]
     sensors = [f"sim{i}" for i in range(num_sensors)] if num_sensors > 1 else ["front"]
     log = sys.stderr
-    print(f"fsd-service demo: simulating {len(sensors)} sensor(s) x 8 sweeps", file=log, flush=True)
-    clouds = {sid: sim_frames(1000 * i, 8, max_points) for i, sid in enumerate(sensors)}
+    keys = ", ".join(f"lidar/{sid}/points" for sid in sensors)
+    print(
+        f"fsd-service demo: a detection worker (a child process) listens on {endpoint}; this process simulates "
+        f"{SIM_SWEEPS} LiDAR sweeps per sensor (replayed in a loop), publishes them to {keys}, and prints what "
+        "the worker publishes on fsd/detections and fsd/latency.",
+        file=log,
+        flush=True,
+    )
+    clouds = {sid: sim_frames(1000 * i, SIM_SWEEPS, max_points) for i, sid in enumerate(sensors)}
     env = dict(os.environ)
     for name in ("FSD_MODE", "FSD_CONNECT", "FSD_ZENOH_CONFIG", "ZENOH_CONFIG"):
         env.pop(name, None)
@@ -125,10 +180,32 @@ def run_demo(
                     break
                 if worker.poll() is not None or time.monotonic() > deadline:
                     raise StartupError(f"the worker did not become ready (exit code {worker.poll()})")
+            if rate_hz is None:
+                infer_ms = _time_one_sweep(session, listener, clouds, worker, ready_timeout_s)
+                rate_hz = plan_rate(infer_ms, len(sensors))
+                summary.rate_why = (
+                    f"sized to this machine: a timed sweep took {infer_ms:.0f} ms, so {rate_hz:g} Hz keeps the worker "
+                    f"about {100 * DEMO_LOAD:.0f}% busy; --rate sets it"
+                )
+            else:
+                summary.rate_why = "--rate"
+            summary.rate_hz = rate_hz
+            if frames is None:
+                frames = plan_frames(rate_hz)
             print(
-                f"fsd-service demo: worker ready; publishing {frames} sweeps/sensor at {rate_hz:g} Hz",
+                f"fsd-service demo: worker ready; publishing {frames} sweeps per sensor at {rate_hz:g} Hz "
+                f"({summary.rate_why}). One row per detections message:",
                 file=log,
+                flush=True,
             )
+            if not quiet:
+                print(DETECTIONS_HEADER, file=log)
+                print(
+                    "(age_ms: sweep stamp -> boxes published; infer_ms: model time of the batch; batch: clouds "
+                    "inferred together; classes: boxes per class)",
+                    file=log,
+                    flush=True,
+                )
             stop = threading.Event()
             report: dict[str, dict[str, int]] = {}
             pub = threading.Thread(
@@ -140,21 +217,24 @@ def run_demo(
                 daemon=True,
             )
             pub.start()
+            pairs = DetectionPairs()
             last_health = None
             idle_deadline = None
             while True:
                 item = listener.get(0.2)
                 if item is not None:
                     kind, msg = item
-                    if kind == "detections":
-                        summary.frames_out += 1
-                        summary.per_class.update(b.label for b in msg.boxes)
-                        if not quiet:
-                            print(format_detections(msg), file=log, flush=True)
-                    elif kind == "latency":
-                        summary.age_ms.append(msg.age_ms)
-                        summary.infer_ms.append(msg.infer_ms)
-                        summary.service_ms.append(msg.service_ms)
+                    if kind in ("detections", "latency"):
+                        if kind == "detections":
+                            summary.frames_out += 1
+                            summary.per_class.update(b.label for b in msg.boxes)
+                        else:
+                            summary.age_ms.append(msg.age_ms)
+                            summary.infer_ms.append(msg.infer_ms)
+                            summary.service_ms.append(msg.service_ms)
+                        pair = pairs.add(kind, msg)
+                        if pair is not None and not quiet:
+                            print(format_detections(*pair), file=log, flush=True)
                     elif kind == "health" and msg.worker_id == worker_id:
                         last_health = msg
                 if pub.is_alive():
@@ -183,6 +263,28 @@ def run_demo(
         print(line)
     ok = summary.frames_out > 0 and summary.worker_exit == 0
     return 0 if ok else 1
+
+
+def _time_one_sweep(
+    session, listener: OutputListener, clouds, worker, timeout_s: float, rounds: int = 2
+) -> float:
+    """Publish one sweep per sensor, ``rounds`` times in turn, and return the slowest model time (ms) the
+    worker reports in the last round (the first call of a fresh process is slower than the rest)."""
+    infer_ms = 0.0
+    for _ in range(rounds):
+        publish_clouds(session, clouds, 0.0, 1, wait_subscriber_s=10.0, log=None)
+        want, got = set(clouds), {}
+        deadline = time.monotonic() + timeout_s
+        while set(got) != want:
+            item = listener.get(0.2)
+            if item is not None and item[0] == "latency" and item[1].sensor_id in want:
+                got[item[1].sensor_id] = item[1].infer_ms
+            if worker.poll() is not None or time.monotonic() > deadline:
+                raise StartupError(f"the worker did not answer the timing sweep (exit code {worker.poll()})")
+        infer_ms = max(got.values())
+    while listener.get(0.3) is not None:  # the timing sweeps' detections and health: not part of the run
+        pass
+    return infer_ms
 
 
 def _settled(health, sent: int) -> bool:

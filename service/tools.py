@@ -246,6 +246,37 @@ class OutputListener:
         self._subs = []
 
 
+#: Column header of format_detections' rows (echo and demo print it above their live tables).
+DETECTIONS_HEADER = (
+    f"{'sensor':<10} {'seq':>6} {'boxes':>5}  {'age_ms':>8} {'infer_ms':>8} {'batch':>5}  classes"
+)
+
+
+class DetectionPairs:
+    """Pairs each DetectionsV1 with its LatencyV1 (separate publishers: either may arrive first).
+
+    add() returns (detections, latency) once both of a (sensor_id, seq) are in, else None; at most
+    ``limit`` unpaired messages are held (the oldest goes first).
+    """
+
+    def __init__(self, limit: int = 1000) -> None:
+        self.limit = limit
+        self.pending: dict = {}
+
+    def add(self, kind: str, msg) -> tuple[DetectionsV1, LatencyV1] | None:
+        ident = (msg.sensor_id, msg.seq)
+        other = self.pending.pop((ident, "latency" if kind == "detections" else "detections"), None)
+        if other is None:
+            self.pending[(ident, kind)] = msg
+            if len(self.pending) > self.limit:
+                self.pending.pop(next(iter(self.pending)))
+            return None
+        return (msg, other) if kind == "detections" else (other, msg)
+
+    def clear(self) -> None:
+        self.pending.clear()
+
+
 def format_detections(msg: DetectionsV1, latency: LatencyV1 | None = None) -> str:
     """One table row for a DetectionsV1."""
     counts = Counter(b.label for b in msg.boxes)
@@ -297,12 +328,11 @@ def run_echo(
     """
     stop = threading.Event()
     _stop_on_signals(stop)
-    header = f"{'sensor':<10} {'seq':>6} {'boxes':>5}  {'age_ms':>8} {'infer_ms':>8} {'batch':>5}  classes"
     with open_session(settings) as session:
         listener = OutputListener(session)
-        print(header, file=out, flush=True)
+        print(DETECTIONS_HEADER, file=out, flush=True)
         seen = 0
-        pending: dict = {}
+        pairs = DetectionPairs()
         mounts: dict[tuple[str, str], str] = {}  # (worker_id, sensor_id) -> the mount as last printed
         deadline = time.monotonic() + duration_s if duration_s > 0 else float("inf")
         while not stop.is_set() and time.monotonic() < deadline and not (count and seen >= count):
@@ -311,16 +341,10 @@ def run_echo(
                 continue
             kind, msg = item
             if kind in ("detections", "latency"):
-                # the two streams are separate publishers: pair them in whichever order they arrive
-                ident = (msg.sensor_id, msg.seq)
-                other = pending.pop((ident, "latency" if kind == "detections" else "detections"), None)
-                if other is None:
-                    pending[(ident, kind)] = msg
-                    if len(pending) > 1000:
-                        pending.pop(next(iter(pending)))
+                pair = pairs.add(kind, msg)
+                if pair is None:
                     continue
-                det, lat = (msg, other) if kind == "detections" else (other, msg)
-                print(format_detections(det, lat), file=out, flush=True)
+                print(format_detections(*pair), file=out, flush=True)
                 seen += 1
             elif kind == "health" and show_health:
                 print(format_health(msg), file=out, flush=True)

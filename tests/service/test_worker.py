@@ -21,7 +21,7 @@ from service_helpers import ROOT, WorkerProcess, clean_env, free_port, start_wor
 
 from schemas import DetectionsV1, ErrorV1, HealthV1, LatencyV1
 from service.codec import encode_cloud
-from service.tools import query_health
+from service.tools import DETECTIONS_HEADER, query_health
 from service.transport import MSGPACK
 
 
@@ -400,18 +400,21 @@ def test_demo_runs_end_to_end_and_exits_zero(checkpoint) -> None:
         "demo",
         "--frames",
         "4",
-        "--rate",
-        "4",
         "--max-points",
         "4000",
         "--view",
         "0",
     ]
-    cmd += ["--checkpoint", str(checkpoint), "--quiet"]
+    cmd += ["--checkpoint", str(checkpoint)]  # no --rate: the demo times a sweep and sizes the rate
     res = subprocess.run(cmd, cwd=ROOT, env=clean_env(), capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stdout + res.stderr
     text = res.stdout
     assert "fsd-service demo summary" in text
+    assert "sized to this machine: a timed sweep took" in text
+    # the live table: a header, then rows whose age is filled in from the paired LatencyV1
+    table = res.stderr.split(DETECTIONS_HEADER, 1)[1].splitlines()
+    rows = [line.split() for line in table if line.startswith("front ")]
+    assert rows and all(float(r[3]) >= 0 and float(r[4]) > 0 for r in rows), table
     frames_in = int(text.split("frames in")[1].split()[0])
     frames_out = int(text.split("frames out")[1].split()[0])
     dropped = int(text.split("dropped")[1].split()[0])
