@@ -65,7 +65,9 @@ def test_readme_model_cli_block_runs_verbatim_in_a_fresh_clone(clone):
     block = next(b for b in _blocks(readme, "bash") if "fsd sample --out sample.bin" in b)
     cmds = _commands(block)
     run = [c for c in cmds if c.startswith(RUN)]
-    unclassified = [c for c in cmds if c not in run and not c.startswith(LONG) and not any(u in c for u in USER_DATA)]
+    unclassified = [
+        c for c in cmds if c not in run and not c.startswith(LONG) and not any(u in c for u in USER_DATA)
+    ]
     assert not unclassified, f"README lines the quickstart test neither runs nor skips: {unclassified}"
     assert [c.split()[1] for c in run] == ["sample", "detect"]
     res = _bash(clone, "\n".join(run + ["fsd --version", "fsd-service --version"]))

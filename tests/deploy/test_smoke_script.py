@@ -27,7 +27,11 @@ def test_smoke_script_without_an_engine_fails_at_the_engine_step(tmp_path):
             (bin_dir / tool).symlink_to(found)
     env = {"PATH": str(bin_dir), "HOME": str(tmp_path)}
     res = subprocess.run(
-        [shutil.which("bash") or "/bin/bash", str(SCRIPT)], env=env, capture_output=True, text=True, timeout=60
+        [shutil.which("bash") or "/bin/bash", str(SCRIPT)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert res.returncode == 1
     assert "FAILED at step 'engine'" in res.stderr and "neither docker nor podman" in res.stderr
