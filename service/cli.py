@@ -128,6 +128,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--ros2-output-topic",
         help="topic of the vision_msgs/msg/Detection3DArray output (default /fsd/detections)",
     )
+    ros.add_argument(
+        "--ros2-autoware-topic",
+        metavar="TOPIC",
+        help="also publish autoware_perception_msgs/msg/DetectedObjects on TOPIC "
+        "(e.g. /perception/object_recognition/detection/objects; default: not published)",
+    )
+    ros.add_argument(
+        "--ros2-distro",
+        choices=["humble", "jazzy", "kilted", "rolling"],
+        help="ROS 2 distro of the rmw_zenoh side (default: ROS_DISTRO, else jazzy); docs/ROS2.md, Distros",
+    )
+    ros.add_argument(
+        "--ros2-rmw-zenoh",
+        metavar="VERSION",
+        help="rmw_zenoh_cpp version there, e.g. 0.2.3: only needed before Humble 0.1.2, Jazzy 0.2.4 and "
+        "Rolling 0.6.0 (their attachment layout differs); default: a current release",
+    )
     run.add_argument(
         "--debug-extra-latency-ms", type=float, help="testing: emulate a slower model, ms per batch"
     )
@@ -259,6 +276,9 @@ def _run(args: argparse.Namespace) -> int:
         ros2_topics=args.ros2_topics,
         ros2_domain=args.ros2_domain,
         ros2_output_topic=args.ros2_output_topic,
+        ros2_autoware_topic=args.ros2_autoware_topic,
+        ros2_distro=args.ros2_distro,
+        ros2_rmw_zenoh=args.ros2_rmw_zenoh,
         debug_extra_latency_ms=args.debug_extra_latency_ms,
     )
     return run_worker(settings)

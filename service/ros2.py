@@ -1,4 +1,4 @@
-"""ROS 2 message layer over rmw_zenoh: key expressions, CDR PointCloud2 in, vision_msgs Detection3DArray out.
+"""ROS 2 over rmw_zenoh: keys, graph tokens, CDR PointCloud2 in, Detection3DArray and DetectedObjects out.
 
 Pure functions, no zenoh session: the worker owns the transport (docs/ARCHITECTURE.md §4.1) and calls these.
 Everything here was checked against rmw_zenoh's sources and the rosbags package; docs/ROS2.md says which
@@ -15,11 +15,20 @@ use ``*`` for the hash so any distro's publisher matches; publications need the 
 rmw_zenoh subscriber declares its own concrete key.
 
 Payload: the plain CDR bytes of the message (4-byte encapsulation header, then the body) -- what rosbags'
-``serialize_cdr`` writes. Attachment: rmw_zenoh (Jazzy >= 0.2.4, Kilted, Rolling >= 0.6.0) attaches, in
-zenoh-ext serialisation, ``int64 sequence_number`` (from 1 per publisher), ``int64 source_timestamp``
-(ns since the epoch) and the 16-byte publisher GID (length-prefixed). A subscriber may ignore it (we only
-read the sequence number); a publisher must send it, because rmw_zenoh's subscription callback drops any
-sample without an attachment ("Unable to obtain attachment").
+``serialize_cdr`` writes. Attachment: rmw_zenoh (Humble >= 0.1.2, Jazzy >= 0.2.4, Kilted, Rolling >= 0.6.0)
+attaches, in zenoh-ext serialisation, ``int64 sequence_number`` (from 1 per publisher), ``int64
+source_timestamp`` (ns since the epoch) and the 16-byte publisher GID (length-prefixed): 33 bytes, the
+"plain" layout. Earlier releases (Humble 0.1.0-0.1.1, Jazzy 0.2.0-0.2.3, Rolling 0.3.0-0.5.x) put each value
+after its name as a zenoh-ext string, the "keyed" layout (77 bytes). A subscriber may ignore it (we only
+read the sequence number); a publisher must send it in the layout its subscribers parse, because rmw_zenoh's
+subscription callback drops any sample whose attachment it cannot read. ``rmw_target`` picks the layout
+from the distro and the rmw_zenoh version.
+
+Graph: rmw_zenoh builds the ROS graph only from liveliness tokens (``@ros2_lv/...``: NN for a node, MP for a
+publisher, MS for a subscription). An entity's GID is XXH3-128 of its liveliness key string, the low 64 bits
+then the high 64 bits, each little-endian (``entity_gid``). The key holds the session's zid and the node and
+entity ids, so a new process has new GIDs and its sequence numbers start over without a spurious
+MESSAGE_LOST.
 
 Sensor id rule: the topic without its leading and trailing '/', with every '/' replaced by '.':
 ``/lidar/top`` -> ``lidar.top``. ROS 2 names hold only letters, digits, '_' and '/', so the result always
@@ -28,9 +37,9 @@ matches the schemas' sensor_id pattern and the rule is one-to-one (a ROS name ne
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
+import secrets
 import struct
 from dataclasses import dataclass
 from functools import lru_cache
@@ -49,9 +58,14 @@ if TYPE_CHECKING:
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
+DETECTED_OBJECTS = "autoware_perception_msgs/msg/DetectedObjects"
 
 #: ROS 2 distributions whose rmw_zenoh key layout we know: Humble has no type hashes.
 Distro = Literal["humble", "jazzy", "kilted", "rolling"]
+DISTROS: tuple[Distro, ...] = ("humble", "jazzy", "kilted", "rolling")
+
+#: rmw_zenoh's attachment: 'plain' (seq, stamp, gid: 33 bytes) or 'keyed' (each value after its name).
+AttachmentLayout = Literal["plain", "keyed"]
 
 #: The hash chunk rmw_zenoh puts in keys on Humble (rosidl there has no type hashes).
 HUMBLE_TYPE_HASH = "TypeHashNotSupported"
@@ -92,15 +106,80 @@ Detection3D[] detections
 """,
 }
 
+# autoware_perception_msgs (autowarefoundation/autoware_msgs; these field lines are unchanged from 1.1.0 to
+# 1.12.0): the five messages of DetectedObjects. The constants do not enter the CDR layout nor the RIHS01
+# hash (REP 2011 hashes fields only); they are here for the values we send. Comments are ours.
+_AUTOWARE_MSGS = {
+    "autoware_perception_msgs/msg/ObjectClassification": """
+uint8 UNKNOWN=0
+uint8 CAR=1
+uint8 TRUCK=2
+uint8 BUS=3
+uint8 TRAILER=4
+uint8 MOTORCYCLE=5
+uint8 BICYCLE=6
+uint8 PEDESTRIAN=7
+uint8 label            # one of the constants above
+float32 probability    # in [0, 1]
+""",
+    "autoware_perception_msgs/msg/Shape": """
+uint8 BOUNDING_BOX=0
+uint8 CYLINDER=1
+uint8 POLYGON=2
+uint8 type
+geometry_msgs/Polygon footprint    # only for POLYGON
+geometry_msgs/Vector3 dimensions   # BOUNDING_BOX: length, width, height, metres
+""",
+    "autoware_perception_msgs/msg/DetectedObjectKinematics": """
+uint8 UNAVAILABLE=0
+uint8 SIGN_UNKNOWN=1
+uint8 AVAILABLE=2
+geometry_msgs/PoseWithCovariance pose_with_covariance
+bool has_position_covariance
+uint8 orientation_availability
+geometry_msgs/TwistWithCovariance twist_with_covariance
+bool has_twist
+bool has_twist_covariance
+""",
+    "autoware_perception_msgs/msg/DetectedObject": """
+float32 existence_probability
+ObjectClassification[] classification
+DetectedObjectKinematics kinematics
+Shape shape
+""",
+    "autoware_perception_msgs/msg/DetectedObjects": """
+std_msgs/Header header
+DetectedObject[] objects
+""",
+}
+
+#: Autoware's ObjectClassification labels (the constants above) by class name; other names are UNKNOWN.
+#: 'cyclist' is BICYCLE and 'motorcyclist' MOTORCYCLE, as Autoware's own LiDAR detectors map them.
+AUTOWARE_LABELS: dict[str, int] = {
+    "unknown": 0,
+    "car": 1,
+    "truck": 2,
+    "bus": 3,
+    "trailer": 4,
+    "motorcycle": 5,
+    "motorcyclist": 5,
+    "bicycle": 6,
+    "cyclist": 6,
+    "pedestrian": 7,
+}
+
+#: DetectedObjectKinematics.orientation_availability values.
+ORIENTATION_SIGN_UNKNOWN, ORIENTATION_AVAILABLE = 1, 2
+
 
 @lru_cache(maxsize=1)
 def typestore() -> Typestore:
-    """rosbags' ROS 2 Jazzy types plus vision_msgs (built once, on first use: no import-time work)."""
+    """rosbags' ROS 2 Jazzy types plus vision_msgs and Autoware's DetectedObjects (built once, on first use)."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
     types: dict[str, Any] = {}
-    for name, text in _VISION_MSGS.items():
+    for name, text in {**_VISION_MSGS, **_AUTOWARE_MSGS}.items():
         types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
@@ -199,7 +278,70 @@ def parse_key(key: str) -> RosKey:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Distro and rmw_zenoh version
+
+
+#: Per distro: rmw_zenoh_cpp's first release (zenoh 1.x), and its first release with the plain attachment
+#: (rmw_zenoh #601: Rolling 0.6.0 and, backported, Jazzy 0.2.4 (#605) and Humble 0.1.2 (#606); Kilted's
+#: releases start at 0.6).
+_RMW_RELEASES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
+    "humble": ((0, 1, 0), (0, 1, 2)),
+    "jazzy": ((0, 2, 0), (0, 2, 4)),
+    "kilted": ((0, 6, 0), (0, 6, 0)),
+    "rolling": ((0, 3, 0), (0, 6, 0)),
+}
+
+
+@dataclass(frozen=True)
+class RmwTarget:
+    """What the ROS 2 side's rmw_zenoh expects: type hashes in keys (not on Humble) and the attachment layout."""
+
+    distro: Distro
+    rmw_zenoh: tuple[int, int, int] | None  # None: a current release
+    attachment: AttachmentLayout
+
+    def describe(self) -> str:
+        version = "current" if self.rmw_zenoh is None else ".".join(map(str, self.rmw_zenoh))
+        hashes = "TypeHashNotSupported" if self.distro == "humble" else "RIHS01"
+        return f"{self.distro} (rmw_zenoh {version}: {hashes} keys, {self.attachment} attachment)"
+
+
+def _version(text: str) -> tuple[int, int, int]:
+    parts = text.strip().split(".")
+    if len(parts) != 3 or not all(p.isdigit() for p in parts):
+        raise ValueError(f"rmw_zenoh version {text!r} is not MAJOR.MINOR.PATCH, e.g. 0.2.3")
+    major, minor, patch = (int(p) for p in parts)
+    return major, minor, patch
+
+
+def rmw_target(distro: str = "jazzy", rmw_zenoh: str | None = None) -> RmwTarget:
+    """The RmwTarget of a ROS 2 distro and (optionally) its rmw_zenoh_cpp version; ValueError in one line.
+
+    No version means a current release of that distro. Versions before a distro's first release (source
+    builds from before zenoh 1.0, whose attachment was a zenoh 0.x map) are refused.
+    """
+    if distro not in _RMW_RELEASES:
+        raise ValueError(
+            f"ROS 2 distro {distro!r} is not supported: rmw_zenoh is released for {', '.join(DISTROS)}"
+        )
+    name: Distro = distro  # type: ignore[assignment]  # checked just above
+    if rmw_zenoh is None:
+        return RmwTarget(name, None, "plain")
+    version = _version(rmw_zenoh)
+    first, plain = _RMW_RELEASES[distro]
+    if version < first:
+        raise ValueError(
+            f"rmw_zenoh {rmw_zenoh} predates the first {distro} release of rmw_zenoh_cpp "
+            f"({'.'.join(map(str, first))}); builds from before zenoh 1.0 are not supported"
+        )
+    return RmwTarget(name, version, "plain" if version >= plain else "keyed")
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Attachment (rmw_zenoh's AttachmentData, zenoh-ext serialisation)
+
+#: The names the keyed layout puts before each value (zenoh-ext strings: LEB128 length, then UTF-8).
+_KEYED_NAMES = (b"sequence_number", b"source_timestamp", b"source_gid")
 
 
 @dataclass(frozen=True)
@@ -211,28 +353,72 @@ class RmwAttachment:
     gid: bytes
 
 
-def encode_attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
-    """Attachment bytes a publisher sends: int64 LE, int64 LE, LEB128 length 16, then the 16 GID bytes."""
+def encode_attachment(
+    sequence_number: int, source_timestamp_ns: int, gid: bytes, layout: AttachmentLayout = "plain"
+) -> bytes:
+    """Attachment bytes a publisher sends.
+
+    plain: int64 LE, int64 LE, LEB128 length 16, then the 16 GID bytes (33 bytes). keyed: the same values,
+    each after its name as a zenoh-ext string ('sequence_number', 'source_timestamp', 'source_gid').
+    """
     if len(gid) != GID_SIZE:
         raise ValueError(f"gid is {len(gid)} bytes, rmw_zenoh expects {GID_SIZE}")
-    return struct.pack("<qqB", sequence_number, source_timestamp_ns, GID_SIZE) + bytes(gid)
+    seq, stamp = struct.pack("<q", sequence_number), struct.pack("<q", source_timestamp_ns)
+    gid_part = bytes([GID_SIZE]) + bytes(gid)
+    if layout == "plain":
+        return seq + stamp + gid_part
+    if layout != "keyed":
+        raise ValueError(f"attachment layout {layout!r} is not 'plain' or 'keyed'")
+    return b"".join(
+        bytes([len(n)]) + n + v for n, v in zip(_KEYED_NAMES, (seq, stamp, gid_part), strict=True)
+    )
 
 
 def decode_attachment(data: bytes | None) -> RmwAttachment | None:
-    """rmw_zenoh's attachment, or None when absent or not in the current layout (subscribers may ignore it)."""
-    if data is None or len(data) != 17 + GID_SIZE or data[16] != GID_SIZE:
+    """rmw_zenoh's attachment in either layout, or None when absent or in neither (subscribers may ignore it)."""
+    if data is None:
         return None
-    seq, stamp = struct.unpack_from("<qq", data, 0)
-    return RmwAttachment(seq, stamp, bytes(data[17:]))
+    data = bytes(data)
+    if len(data) == 17 + GID_SIZE and data[16] == GID_SIZE:
+        seq, stamp = struct.unpack_from("<qq", data, 0)
+        return RmwAttachment(seq, stamp, data[17:])
+    values, pos = [], 0
+    for name, size in zip(_KEYED_NAMES, (8, 8, 1 + GID_SIZE), strict=True):
+        head = bytes([len(name)]) + name
+        if data[pos : pos + len(head)] != head or len(data) < pos + len(head) + size:
+            return None
+        pos += len(head)
+        values.append(data[pos : pos + size])
+        pos += size
+    if pos != len(data) or values[2][0] != GID_SIZE:
+        return None
+    (seq,), (stamp,) = struct.unpack("<q", values[0]), struct.unpack("<q", values[1])
+    return RmwAttachment(seq, stamp, values[2][1:])
 
 
-def publisher_gid(name: str) -> bytes:
-    """A stable 16-byte GID for one of our publishers (rmw_zenoh hashes its liveliness key; any unique value works)."""
-    return hashlib.blake2b(name.encode(), digest_size=GID_SIZE).digest()
+def entity_gid(liveliness_key: str) -> bytes:
+    """rmw_zenoh's GID of an entity: XXH3-128 of its liveliness key, low 64 bits then high 64, each little-endian.
+
+    (rmw_zenoh copies the two uint64 halves of the hash with memcpy, so the bytes are little-endian on the
+    little-endian hosts ROS 2 runs on; this is the GID in the attachment and in ``ros2 topic info -v``.)
+    """
+    import xxhash
+
+    return xxhash.xxh3_128_intdigest(liveliness_key.encode()).to_bytes(GID_SIZE, "little")
+
+
+def new_node_id() -> int:
+    """A node id for this process: random, so a restarted worker's liveliness keys (and GIDs) are new even when
+    its zenoh id is fixed by configuration (rmw_zenoh's ids are decimal strings of a size_t)."""
+    return secrets.randbelow(2**31)
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Liveliness (rmw_zenoh's graph cache: what makes `ros2 topic list` see a publisher)
+# Liveliness (rmw_zenoh's graph cache: what makes `ros2 topic list` and `ros2 topic info` see us)
+
+#: rmw QoS policy values as they appear in liveliness keys (rmw/types.h).
+RELIABLE, BEST_EFFORT = 1, 2
+VOLATILE = 2
 
 
 def _mangle(name: str) -> str:
@@ -240,11 +426,44 @@ def _mangle(name: str) -> str:
     return name.replace("/", "%") or "%"
 
 
+def _qos(depth: int, reliability: int | None = None, durability: int | None = None) -> str:
+    """rmw_zenoh's QoS chunk: reliability:durability:history,depth:deadline:lifespan:liveliness.
+
+    A field equal to rmw_zenoh's default profile (reliable, volatile, keep-last, infinite durations, automatic
+    liveliness) is left empty, as rmw_zenoh writes it; depth is always written (rmw_zenoh's default is 42).
+    """
+    rel = "" if reliability is None else str(reliability)
+    dur = "" if durability is None else str(durability)
+    return f"{rel}:{dur}:,{depth}:,:,:,,"
+
+
 def node_liveliness_key(zid: str, node: str, domain: int = 0, node_id: int = 0, namespace: str = "/") -> str:
     """Liveliness token of a ROS node ('NN'): '@ros2_lv/<domain>/<zid>/<nid>/<nid>/NN/%/<ns>/<node>'."""
     _check_domain(domain)
     ns = "%" if namespace in ("", "/") else _mangle(namespace)
     return f"@ros2_lv/{domain}/{zid}/{node_id}/{node_id}/NN/%/{ns}/{node}"
+
+
+def _endpoint_liveliness_key(
+    kind: Literal["MP", "MS"],
+    zid: str,
+    node: str,
+    topic: str,
+    msgtype: str,
+    domain: int,
+    node_id: int,
+    entity_id: int,
+    namespace: str,
+    qos: str,
+    distro: Distro,
+) -> str:
+    _check_domain(domain)
+    ns = "%" if namespace in ("", "/") else _mangle(namespace)
+    fq_topic = "%" + "%".join(_topic_tokens(topic))
+    return (
+        f"@ros2_lv/{domain}/{zid}/{node_id}/{entity_id}/{kind}/%/{ns}/{node}/{fq_topic}/"
+        f"{dds_type_name(msgtype)}/{type_hash(msgtype, distro)}/{qos}"
+    )
 
 
 def publisher_liveliness_key(
@@ -264,13 +483,32 @@ def publisher_liveliness_key(
     Layout: '@ros2_lv/<domain>/<zid>/<nid>/<eid>/MP/<enclave>/<ns>/<node>/<topic>/<type>/<hash>/<qos>',
     names mangled ('/' -> '%'), QoS fields left empty where they equal rmw's default profile.
     """
-    _check_domain(domain)
-    ns = "%" if namespace in ("", "/") else _mangle(namespace)
-    fq_topic = "%" + "%".join(_topic_tokens(topic))
-    qos = f"::,{depth}:,:,:,,"  # reliability, durability, history default; depth; deadline, lifespan, liveliness
-    return (
-        f"@ros2_lv/{domain}/{zid}/{node_id}/{entity_id}/MP/%/{ns}/{node}/{fq_topic}/"
-        f"{dds_type_name(msgtype)}/{type_hash(msgtype, distro)}/{qos}"
+    return _endpoint_liveliness_key(
+        "MP", zid, node, topic, msgtype, domain, node_id, entity_id, namespace, _qos(depth), distro
+    )
+
+
+def subscription_liveliness_key(
+    zid: str,
+    node: str,
+    topic: str,
+    msgtype: str = POINTCLOUD2,
+    domain: int = 0,
+    node_id: int = 0,
+    entity_id: int = 2,
+    namespace: str = "/",
+    depth: int = 5,
+    distro: Distro = "jazzy",
+) -> str:
+    """Liveliness token of a subscription ('MS'), the layout of a publisher's, with QoS best-effort / volatile /
+    keep-last(depth) (rclcpp's SensorDataQoS: it matches best-effort and reliable LiDAR publishers alike).
+
+    Durability is written out ('2') rather than left empty: early rmw_zenoh releases read an empty durability
+    as transient-local, their default then, and would see a transient-local subscription.
+    """
+    qos = _qos(depth, reliability=BEST_EFFORT, durability=VOLATILE)
+    return _endpoint_liveliness_key(
+        "MS", zid, node, topic, msgtype, domain, node_id, entity_id, namespace, qos, distro
     )
 
 
@@ -541,6 +779,89 @@ def encode_detection3d_array(
         detections.append(det_t(header=header, results=[hypothesis], bbox=bbox, id=""))
     msg = types[DETECTION3D_ARRAY](header=header, detections=detections)
     return bytes(typestore().serialize_cdr(msg, DETECTION3D_ARRAY))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Autoware DetectedObjects out
+
+
+def autoware_label(class_name: str) -> int:
+    """Autoware's ObjectClassification label of a class name ('car' -> CAR = 1, 'cyclist' -> BICYCLE = 6)."""
+    return AUTOWARE_LABELS.get(class_name.strip().lower(), 0)
+
+
+def encode_detected_objects(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+    frame_id: str,
+    stamp_ns: int,
+    orientation_availability: int = ORIENTATION_SIGN_UNKNOWN,
+) -> bytes:
+    """CDR bytes of an autoware_perception_msgs/msg/DetectedObjects: one DetectedObject per box, in order.
+
+    boxes: [M, 7] (x, y, z, l, w, h, yaw), gravity centre, metres and radians, in frame_id; scores: [M];
+    labels: [M] int indices into class_names. Each object: existence_probability = score; one
+    ObjectClassification (Autoware's label of the class name, probability = score); kinematics with
+    pose_with_covariance = box centre and yaw as a quaternion about z (zero covariance,
+    has_position_covariance false), the given orientation_availability (SIGN_UNKNOWN when the model's yaw is
+    known only up to pi, AVAILABLE for a full heading), zero twist (has_twist false); shape BOUNDING_BOX with
+    dimensions (l, w, h) and an empty footprint.
+    """
+    types = typestore().types
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)  # [M, 7]
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)  # [M]
+    lab = np.asarray(labels, dtype=np.int64).reshape(-1)  # [M]
+    if not len(b) == len(s) == len(lab):
+        raise ValueError(f"boxes {len(b)}, scores {len(s)} and labels {len(lab)} differ in length")
+    if orientation_availability not in (0, ORIENTATION_SIGN_UNKNOWN, ORIENTATION_AVAILABLE):
+        raise ValueError(f"orientation_availability {orientation_availability} is not 0, 1 or 2")
+    header = _header(frame_id, stamp_ns)
+    geo = {n: types[f"geometry_msgs/msg/{n}"] for n in ("Point", "Quaternion", "Pose", "Vector3", "Twist")}
+    pose_cov_t = types["geometry_msgs/msg/PoseWithCovariance"]
+    twist_cov_t, polygon_t = (
+        types["geometry_msgs/msg/TwistWithCovariance"],
+        types["geometry_msgs/msg/Polygon"],
+    )
+    aw = {n: types[f"autoware_perception_msgs/msg/{n}"] for n in ("ObjectClassification", "Shape")}
+    kin_t = types["autoware_perception_msgs/msg/DetectedObjectKinematics"]
+    obj_t = types["autoware_perception_msgs/msg/DetectedObject"]
+    zero3 = geo["Vector3"](x=0.0, y=0.0, z=0.0)
+    still = twist_cov_t(twist=geo["Twist"](linear=zero3, angular=zero3), covariance=np.zeros(36, np.float64))
+    label_of = [autoware_label(str(name)) for name in class_names]
+    objects = []
+    for (x, y, z, length, width, height, yaw), score, label in zip(
+        b.tolist(), s.tolist(), lab.tolist(), strict=True
+    ):
+        pose = geo["Pose"](
+            position=geo["Point"](x=x, y=y, z=z),
+            orientation=geo["Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)),
+        )
+        kinematics = kin_t(
+            pose_with_covariance=pose_cov_t(pose=pose, covariance=np.zeros(36, dtype=np.float64)),
+            has_position_covariance=False,
+            orientation_availability=orientation_availability,
+            twist_with_covariance=still,
+            has_twist=False,
+            has_twist_covariance=False,
+        )
+        shape = aw["Shape"](
+            type=0,  # BOUNDING_BOX
+            footprint=polygon_t(points=[]),
+            dimensions=geo["Vector3"](x=length, y=width, z=height),
+        )
+        classification = aw["ObjectClassification"](label=label_of[label], probability=score)
+        objects.append(
+            obj_t(
+                existence_probability=score,
+                classification=[classification],
+                kinematics=kinematics,
+                shape=shape,
+            )
+        )
+    msg = types[DETECTED_OBJECTS](header=header, objects=objects)
+    return bytes(typestore().serialize_cdr(msg, DETECTED_OBJECTS))
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:

@@ -18,7 +18,7 @@ import json
 import os
 import socket
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -33,6 +33,9 @@ from pydantic import (
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.codec import CodecLimits
+
+if TYPE_CHECKING:
+    from service.ros2 import RmwTarget
 
 
 class StartupError(RuntimeError):
@@ -249,6 +252,22 @@ class WorkerSettings(ZenohSettings):
         "/fsd/detections",
         description="ROS 2 topic of the vision_msgs/msg/Detection3DArray published for each ROS 2 input.",
     )
+    ros2_autoware_topic: str | None = Field(
+        None,
+        description="ROS 2 topic of an autoware_perception_msgs/msg/DetectedObjects published for each ROS 2 "
+        "input as well, e.g. '/perception/object_recognition/detection/objects'; None: not published.",
+    )
+    ros2_distro: str = Field(
+        "jazzy",
+        validation_alias=AliasChoices("ros2_distro", "FSD_ROS2_DISTRO", "ROS_DISTRO"),
+        description="ROS 2 distro of the rmw_zenoh side: humble (keys with TypeHashNotSupported), jazzy, "
+        "kilted or rolling (RIHS01 type hashes) (default: ROS_DISTRO, else jazzy).",
+    )
+    ros2_rmw_zenoh: str | None = Field(
+        None,
+        description="rmw_zenoh_cpp version of the ROS 2 side, e.g. '0.2.3'; only needed before Humble 0.1.2, "
+        "Jazzy 0.2.4 and Rolling 0.6.0, whose attachment is the keyed layout; None: a current release.",
+    )
     score_thresh: Annotated[str | None, NoDecode] = Field(
         None,
         description="Per-class minimum score of the published boxes, on top of the checkpoint's own: one value "
@@ -317,13 +336,34 @@ class WorkerSettings(ZenohSettings):
 
         return score_thresholds(self.score_thresh, class_names)
 
-    @field_validator("ros2_output_topic")
+    @field_validator("ros2_output_topic", "ros2_autoware_topic")
     @classmethod
-    def _ros2_output_topic(cls, value: str) -> str:
+    def _ros2_output_topic(cls, value: str | None) -> str | None:
         from service.ros2 import sensor_id_from_topic
 
-        sensor_id_from_topic(value)  # the same name rules
+        if value is not None:
+            sensor_id_from_topic(value)  # the same name rules
         return value
+
+    @model_validator(mode="after")
+    def _ros2_target(self) -> WorkerSettings:
+        """The distro and rmw_zenoh version must name a supported rmw_zenoh (checked only with ROS 2 topics, so
+        an unrelated ROS_DISTRO in the environment does not stop a worker without them)."""
+        if self.ros2_topics:
+            self.ros2_target()  # ValueError in one line
+            autoware = (self.ros2_autoware_topic or "").strip("/")
+            if autoware == self.ros2_output_topic.strip("/"):
+                raise ValueError(
+                    f"ros2_autoware_topic {self.ros2_autoware_topic!r} is the Detection3DArray topic too: "
+                    "give the two outputs different topics"
+                )
+        return self
+
+    def ros2_target(self) -> RmwTarget:
+        """What the ROS 2 side's rmw_zenoh expects (type hashes, attachment layout); ValueError if unsupported."""
+        from service.ros2 import rmw_target
+
+        return rmw_target(self.ros2_distro.strip().lower(), self.ros2_rmw_zenoh)
 
     @field_validator("input_key")
     @classmethod

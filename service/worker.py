@@ -10,7 +10,8 @@ Threads (docs/ARCHITECTURE.md §4.1: zenoh is an edge):
 - zenoh's liveliness subscriber thread updates the live member set of the dynamic pool (never blocks).
 - the predictor thread loads and warms up the model, then loops: collect a micro-batch, infer, publish
   each cloud's DetectionsV1 and LatencyV1 (no hand-off to another thread: one less wake-up per frame),
-  and for a ROS 2 input also a vision_msgs/msg/Detection3DArray on the ROS output topic.
+  and for a ROS 2 input also a vision_msgs/msg/Detection3DArray on the ROS output topic (and an Autoware
+  DetectedObjects with ``ros2_autoware_topic``): service.ros2_node holds these and the node's graph tokens.
 - the outbox thread publishes errors (queued by the subscriber callback), health every period, and
   replies to health queries (queued by the queryable callback) on the concrete key.
 - the main thread opens the session, waits for a signal and runs the lifecycle
@@ -22,7 +23,6 @@ from __future__ import annotations
 import hashlib
 import os
 import queue
-import re
 import signal
 import sys
 import threading
@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from functools import partial
 from typing import TextIO
 
-import numpy as np
 import zenoh
 
 from schemas import DetectionsV1, ErrorV1, FrameTimingV1, LatencyV1, PointCloudV1
@@ -43,18 +42,8 @@ from service.membership import Membership, Ownership, StaticOwnership, worker_fr
 from service.memory import HeapTrimmer
 from service.mount import SensorMount, SensorMounts
 from service.predictor import IDENTITY, Predictor, SensorTransform, load_predictor, model_points
-from service.ros2 import (
-    decode_attachment,
-    decode_pointcloud2,
-    decoded_cloud,
-    encode_attachment,
-    encode_detection3d_array,
-    node_liveliness_key,
-    publication_key,
-    publisher_gid,
-    publisher_liveliness_key,
-    subscription_key,
-)
+from service.ros2 import decode_attachment, decode_pointcloud2, decoded_cloud, subscription_key
+from service.ros2_node import RosNode
 from service.settings import StartupError, WorkerSettings
 from service.transport import JSON, open_session, sensor_from_key
 
@@ -120,13 +109,10 @@ class Worker:
         self._token: zenoh.LivelinessToken | None = None
         self._role_token: zenoh.LivelinessToken | None = None
         self._liveliness_sub: zenoh.Subscriber | None = None
-        # ROS 2 (rmw_zenoh): one subscriber per topic, one Detection3DArray publisher, the graph tokens
+        # ROS 2 (rmw_zenoh): one subscriber per topic; the node (outputs, graph tokens) once the session is open
         self._ros_sensors = settings.ros2_sensors()  # topic -> sensor id
         self._ros_subscribers: list[zenoh.Subscriber] = []
-        self._ros_graph: list[zenoh.LivelinessToken] = []
-        self._pub_ros: zenoh.Publisher | None = None
-        self._ros_gid = publisher_gid(f"{settings.worker_id}/{settings.ros2_output_topic}")
-        self._ros_out_seq = 0  # rmw_zenoh attachment sequence number, from 1 (predictor thread only)
+        self._ros: RosNode | None = None
         self._ros_in_seq: dict[str, int] = {}  # per ROS sensor, for clouds without an rmw attachment
         self._threads: list[threading.Thread] = []
         self.ownership: Ownership
@@ -158,12 +144,8 @@ class Worker:
         self._pub_err = session.declare_publisher(s.errors_key, **self._small_qos())
         self._queryable = session.declare_queryable(self.health_query_key, self._on_query)
         if self._ros_sensors:
-            self._pub_ros = session.declare_publisher(
-                publication_key(s.ros2_output_topic, domain=s.ros2_domain),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.REAL_TIME,
-                express=True,
-            )
+            self._ros = RosNode.plan(s, str(session.info.zid()))
+            self._ros.declare_publishers(session)
         self._threads = [
             threading.Thread(target=self._outbox_loop, name="fsd-outbox", daemon=True),
             threading.Thread(target=self._predictor_loop, name="fsd-predictor", daemon=True),
@@ -184,8 +166,8 @@ class Worker:
             self._ros_subscribers.append(
                 session.declare_subscriber(key, partial(self._on_ros_cloud, sensor_id=sensor_id))
             )
-        if self._ros_sensors:
-            self._declare_ros_graph(session)
+        if self._ros is not None:
+            self._ros.declare_graph(session)
         if isinstance(self.ownership, Membership):
             self._token = session.liveliness().declare_token(f"{s.membership_key}/{s.worker_id}")
         self.monitor.set_state("ready")
@@ -234,21 +216,6 @@ class Worker:
                     found.append(member)
         membership.seed(found, since_ns)
 
-    def _declare_ros_graph(self, session: zenoh.Session) -> None:
-        """rmw_zenoh graph tokens of our node and its Detection3DArray publisher (``ros2 topic list`` reads them).
-
-        Node name: ``fsd_<worker id>`` with every character outside [A-Za-z0-9_] replaced by '_'.
-        """
-        s = self.settings
-        zid = str(session.info.zid())
-        node = "fsd_" + re.sub(r"[^A-Za-z0-9_]", "_", s.worker_id)
-        liveliness = session.liveliness()
-        for key in (
-            node_liveliness_key(zid, node, domain=s.ros2_domain),
-            publisher_liveliness_key(zid, node, s.ros2_output_topic, domain=s.ros2_domain, entity_id=1),
-        ):
-            self._ros_graph.append(liveliness.declare_token(key))
-
     def _open_session(self) -> zenoh.Session:
         """The worker's session; RuntimeError when start() has not opened it (or stop() closed it)."""
         if self._session is None:
@@ -256,6 +223,11 @@ class Worker:
                 f"worker {self.settings.worker_id!r} has no open zenoh session: call start() first"
             )
         return self._session
+
+    @property
+    def ros(self) -> RosNode | None:
+        """The worker's ROS 2 node (graph tokens, outputs), once start() opened the session; None without ROS 2."""
+        return self._ros
 
     @property
     def health_query_key(self) -> str:
@@ -309,9 +281,8 @@ class Worker:
         self._close()
 
     def _close(self) -> None:
-        for token in self._ros_graph:
-            token.undeclare()
-        self._ros_graph = []
+        if self._ros is not None:
+            self._ros.undeclare_graph()
         if self._role_token is not None:
             self._role_token.undeclare()
             self._role_token = None
@@ -496,6 +467,8 @@ class Worker:
                     self.settings.checkpoint, self.settings.device, self.settings.debug_extra_latency_ms
                 )
             self.monitor.model = model_info(self._predictor.detector)
+            if self._ros is not None:
+                self._ros.set_model(self._predictor.detector)
             try:
                 self._score_thresh = self.settings.score_thresholds(self._predictor.class_names)
                 if self._score_thresh is None:  # the checkpoint's reporting threshold, for every class
@@ -668,28 +641,16 @@ class Worker:
         self._pub_lat.put(latency.model_dump_json())
 
     def _publish_ros(self, msg: DetectionsV1) -> None:
-        """The Detection3DArray of one ROS 2 input (the DetectionsV1's boxes, same order), rmw attachment on."""
-        pub = self._pub_ros
-        if pub is None:
+        """The ROS 2 outputs of one ROS 2 input (the DetectionsV1's boxes, same order), rmw attachment on."""
+        if self._ros is None:
             return
-        boxes = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in msg.boxes], dtype=np.float64)
         try:
-            payload = encode_detection3d_array(
-                boxes.reshape(-1, 7),
-                np.array([b.score for b in msg.boxes], dtype=np.float64),
-                np.array([b.label_id for b in msg.boxes], dtype=np.int64),
-                msg.class_names,
-                msg.frame_id,
-                msg.stamp_ns,
-            )
+            self._ros.publish(msg)
         except ValueError as exc:  # e.g. a stamp past 2038 (int32 seconds): DetectionsV1 is out already
             self._log_once(
                 f"ros-encode:{msg.sensor_id}",
-                f"fsd-service: warning: no Detection3DArray for sensor {msg.sensor_id!r}: {exc}",
+                f"fsd-service: warning: no ROS 2 detections for sensor {msg.sensor_id!r}: {exc}",
             )
-            return
-        self._ros_out_seq += 1
-        pub.put(payload, attachment=encode_attachment(self._ros_out_seq, time.time_ns(), self._ros_gid))
 
     def _publish_health(self) -> None:
         if self._session is not None:
@@ -752,10 +713,10 @@ def run_worker(settings: WorkerSettings, predictor: Predictor | None = None, log
         info = worker.monitor.model
         what = "model unknown" if info is None else f"{info.name} {info.version} on {info.device}"
         ros = ""
-        if settings.ros2_topics:
+        if worker.ros is not None:
             ros = (
                 f"; ROS 2 domain {settings.ros2_domain}: PointCloud2 from {list(settings.ros2_topics)}, "
-                f"Detection3DArray on {settings.ros2_output_topic!r}"
+                f"{worker.ros.describe()}"
             )
         print(
             f"fsd-service: ready: {what}; listening on {settings.listen}, "

@@ -345,8 +345,8 @@ def test_invalid_topics_are_refused(topic: str) -> None:
 
 def test_attachment_is_rmw_zenohs_zenoh_ext_layout() -> None:
     zenoh_ext = pytest.importorskip("zenoh.ext")
-    gid = ros2.publisher_gid("fsd/worker-1/fsd/detections")
-    assert len(gid) == 16 and gid == ros2.publisher_gid("fsd/worker-1/fsd/detections")
+    gid = ros2.entity_gid(ros2.publisher_liveliness_key("abc", "fsd", "/fsd/detections"))
+    assert len(gid) == 16
     data = ros2.encode_attachment(7, STAMP_NS, gid)
     reference = zenoh_ext.z_serialize((zenoh_ext.Int64(7), zenoh_ext.Int64(STAMP_NS), gid)).to_bytes()
     assert data == reference

@@ -2,13 +2,18 @@
 
 A PointCloud2 of a real KITTI scan on rmw_zenoh's key gives DetectionsV1 with the ROS header echoed and a
 vision_msgs Detection3DArray with the same boxes; a ROS sensor without settings gets its mount estimated;
-malformed CDR gives ErrorV1 with exact counters; the worker declares rmw_zenoh's graph tokens.
+malformed CDR gives ErrorV1 with exact counters; the worker declares rmw_zenoh's graph tokens (a node, a
+subscription per input, a publisher per output); each output's attachment carries the GID rmw_zenoh derives
+from that publisher's token (XXH3-128, recomputed here) and its own sequence; an Autoware DetectedObjects
+goes out with the same boxes; a restarted worker gets new GIDs; Humble with rmw_zenoh 0.1.1 gets keys
+without type hashes and the keyed attachment.
 """
 
 from __future__ import annotations
 
 import json
 import queue
+import struct
 import time
 
 import numpy as np
@@ -23,7 +28,13 @@ from service.tools import query_health
 STAMP_NS = 1_700_000_000_123_456_789
 FLOAT32 = 7
 TOPIC, BAD_TOPIC, RAW_TOPIC = "/lidar/top", "/lidar/bad", "/lidar/raw"  # raw: no --sensors entry
-SENSORS = [{"sensor_id": "lidar.top", "z_offset": 1.73}, {"sensor_id": "lidar.bad", "z_offset": 1.73}]
+AW_TOPIC = "/lidar/aw"  # simulated clouds (canonical frame) for the output checks
+AUTOWARE_OUT = "/perception/object_recognition/detection/objects"
+SENSORS = [
+    {"sensor_id": "lidar.top", "z_offset": 1.73},
+    {"sensor_id": "lidar.bad", "z_offset": 1.73},
+    {"sensor_id": "lidar.aw", "z_offset": 0.0},
+]
 
 
 def pointcloud2(points: np.ndarray, frame_id: str = "velodyne", stamp_ns: int = STAMP_NS) -> bytes:
@@ -104,7 +115,17 @@ def worker(checkpoint, worker_starter, tmp_path_factory):
     w = worker_starter(
         checkpoint,
         tmp_path_factory.mktemp("ros"),
-        *("--ros2-topic", TOPIC, "--ros2-topic", BAD_TOPIC, "--ros2-topic", RAW_TOPIC, "--ros2-domain", "0"),
+        *(
+            "--ros2-topic",
+            TOPIC,
+            "--ros2-topic",
+            BAD_TOPIC,
+            "--ros2-topic",
+            RAW_TOPIC,
+            "--ros2-topic",
+            AW_TOPIC,
+        ),
+        *("--ros2-domain", "0", "--ros2-distro", "jazzy", "--ros2-autoware-topic", AUTOWARE_OUT),
         *("--sensors", json.dumps(SENSORS), "--max-wait-ms", "0"),
         worker_id="ros-w",
     )
@@ -120,7 +141,7 @@ def test_kitti_pointcloud2_gives_detections_and_a_detection3d_array(worker, sess
     out_key = ros2.publication_key("/fsd/detections")
     q = Queues(session, "fsd/detections", out_key)
     pub = ros_publisher(session, TOPIC)
-    gid = ros2.publisher_gid("test/lidar/top")
+    gid = ros2.entity_gid(ros2.publisher_liveliness_key("0", "test", TOPIC, ros2.POINTCLOUD2))
     pub.put(pointcloud2(points), attachment=ros2.encode_attachment(5, time.time_ns(), gid))
 
     det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
@@ -190,15 +211,129 @@ def test_malformed_cdr_gives_error_and_exact_counters(worker, session_to, clouds
     assert (s.received, s.processed, s.dropped, s.rejected, s.last_seq) == (3, 1, 0, 2, 2)
 
 
-def test_graph_tokens_let_ros2_tools_see_the_output_topic(worker, session_to) -> None:
-    session = session_to(worker.endpoint)
-    keys = [
-        str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok is not None
+def graph_tokens(session: zenoh.Session, domain: int = 0) -> list[str]:
+    """Every rmw_zenoh liveliness token of a domain on the bus (a bounded liveliness query)."""
+    replies = session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=2.0)
+    return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+
+def rmw_gid(liveliness_key: str) -> bytes:
+    """rmw_zenoh's GID of a token, computed here: XXH3-128 of the key, low then high 64 bits, little-endian."""
+    xxhash = pytest.importorskip("xxhash")
+    high, low = struct.unpack(">QQ", xxhash.xxh3_128(liveliness_key.encode()).digest())
+    return struct.pack("<QQ", low, high)
+
+
+def test_graph_tokens_let_ros2_tools_see_inputs_and_outputs(worker, session_to) -> None:
+    keys = graph_tokens(session_to(worker.endpoint))
+    by_kind: dict[str, list[list[str]]] = {}
+    for key in keys:
+        parts = key.split("/")
+        by_kind.setdefault(parts[5], []).append(parts)
+    (node,) = by_kind["NN"]
+    assert node[8] == "fsd_ros_w" and node[3] == node[4]
+    zid, nid = node[2], node[3]
+    subs = {p[9]: p for p in by_kind["MS"]}  # `ros2 topic info /lidar/top` counts these as subscribers
+    assert set(subs) == {"%lidar%top", "%lidar%bad", "%lidar%raw", "%lidar%aw"}
+    pubs = {p[9]: p for p in by_kind["MP"]}
+    assert set(pubs) == {"%fsd%detections", "%perception%object_recognition%detection%objects"}
+    for parts in [*subs.values(), *pubs.values()]:
+        assert len(parts) == 13 and (parts[2], parts[3], parts[8]) == (zid, nid, "fsd_ros_w"), parts
+    for parts in subs.values():
+        assert parts[10:] == [
+            "sensor_msgs::msg::dds_::PointCloud2_",
+            ros2.type_hash(ros2.POINTCLOUD2),
+            "2:2:,5:,:,:,,",  # best-effort, volatile, keep-last 5
+        ]
+    assert pubs["%fsd%detections"][10] == "vision_msgs::msg::dds_::Detection3DArray_"
+    assert pubs["%perception%object_recognition%detection%objects"][10:12] == [
+        "autoware_perception_msgs::msg::dds_::DetectedObjects_",
+        ros2.type_hash(ros2.DETECTED_OBJECTS),
     ]
-    nodes = [k for k in keys if "/NN/" in k]
-    pubs = [k for k in keys if "/MP/" in k]
-    assert len(nodes) == 1 and nodes[0].endswith("/fsd_ros_w")
-    assert (
-        len(pubs) == 1
-        and "/fsd_ros_w/%fsd%detections/vision_msgs::msg::dds_::Detection3DArray_/RIHS01_" in pubs[0]
+    entity_ids = [int(p[4]) for p in [*subs.values(), *pubs.values()]]
+    assert len(set(entity_ids)) == 6 and int(nid) not in entity_ids
+
+
+def test_outputs_carry_rmw_gids_sequences_and_autoware_objects(worker, session_to, clouds) -> None:
+    session = session_to(worker.endpoint)
+    tokens = [k for k in graph_tokens(session) if "/MP/" in k]
+    (vision_token,) = [k for k in tokens if "/%fsd%detections/" in k]
+    (autoware_token,) = [k for k in tokens if "/%perception%object_recognition%detection%objects/" in k]
+    vision_key = ros2.publication_key("/fsd/detections")
+    autoware_key = ros2.publication_key(AUTOWARE_OUT, ros2.DETECTED_OBJECTS)
+    q = Queues(session, "fsd/detections", vision_key, autoware_key)
+    pub = ros_publisher(session, AW_TOPIC)
+    sequences: dict[str, list[int]] = {vision_key: [], autoware_key: []}
+    for i in range(2):  # one at a time, so each output's sequence numbers are consecutive
+        pub.put(pointcloud2(clouds[i], frame_id="base_link", stamp_ns=STAMP_NS + i))
+        det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
+        assert (det.sensor_id, det.frame_id, det.stamp_ns) == ("lidar.aw", "base_link", STAMP_NS + i)
+        for key, token in ((vision_key, vision_token), (autoware_key, autoware_token)):
+            got_key, _, attachment = q.next(key)
+            rmw = ros2.decode_attachment(attachment)
+            assert got_key == key and rmw is not None and len(attachment) == 33  # Jazzy >= 0.2.4 layout
+            assert rmw.gid == rmw_gid(token)  # what `ros2 topic info -v` shows for this publisher
+            sequences[key].append(rmw.sequence_number)
+    for seq in sequences.values():
+        assert seq[0] >= 1 and seq[1] == seq[0] + 1
+    assert rmw_gid(vision_token) != rmw_gid(autoware_token)
+
+    pub.put(pointcloud2(clouds[2], frame_id="base_link", stamp_ns=STAMP_NS + 2))
+    det = DetectionsV1.model_validate_json(q.next("fsd/detections")[1])
+    _, payload, _ = q.next(autoware_key)
+    objects = ros2.typestore().deserialize_cdr(payload, ros2.DETECTED_OBJECTS)
+    assert objects.header.frame_id == "base_link"
+    assert objects.header.stamp.sec * 10**9 + objects.header.stamp.nanosec == STAMP_NS + 2
+    assert len(objects.objects) == len(det.boxes) > 0
+    for obj, b in zip(objects.objects, det.boxes, strict=True):
+        pose = obj.kinematics.pose_with_covariance.pose
+        dims = obj.shape.dimensions
+        got = [pose.position.x, pose.position.y, pose.position.z, dims.x, dims.y, dims.z]
+        np.testing.assert_allclose(got, [b.x, b.y, b.z, b.l, b.w, b.h], atol=1e-9)
+        assert obj.shape.type == 0 and obj.classification[0].label == ros2.autoware_label(b.label)
+        assert abs(obj.existence_probability - b.score) < 1e-6
+        assert abs(obj.classification[0].probability - b.score) < 1e-6
+        assert obj.kinematics.orientation_availability in (1, 2)
+    q.next(vision_key)
+
+
+def test_a_restarted_worker_gets_new_gids_and_humble_gets_its_layout(
+    checkpoint, worker_starter, tmp_path, session_to, clouds
+) -> None:
+    """Same worker id three times: new GIDs each start (no spurious MESSAGE_LOST); then Humble rmw_zenoh 0.1.1."""
+    args = ("--ros2-topic", "/lidar/r", "--ros2-domain", "7", "--max-wait-ms", "0")
+    gids = []
+    for _ in range(2):
+        w = worker_starter(checkpoint, tmp_path, *args, "--ros2-distro", "jazzy", worker_id="ros-r")
+        try:
+            (token,) = [k for k in graph_tokens(session_to(w.endpoint), 7) if "/MP/" in k]
+            gids.append(rmw_gid(token))
+        finally:
+            assert w.terminate() == 0
+    assert gids[0] != gids[1]
+
+    w = worker_starter(
+        checkpoint, tmp_path, *args, "--ros2-distro", "humble", "--ros2-rmw-zenoh", "0.1.1", worker_id="ros-r"
     )
+    try:
+        session = session_to(w.endpoint)
+        tokens = graph_tokens(session, 7)
+        endpoints = [k.split("/") for k in tokens if "/NN/" not in k]  # the MS and the MP token
+        assert len(tokens) == 3 and [p[11] for p in endpoints] == ["TypeHashNotSupported"] * 2
+        (token,) = [k for k in tokens if "/MP/" in k]
+        out_key = ros2.publication_key("/fsd/detections", domain=7, distro="humble")
+        assert out_key.endswith("/TypeHashNotSupported")
+        q = Queues(session, out_key)
+        key = ros2.publication_key("/lidar/r", ros2.POINTCLOUD2, domain=7, distro="humble")
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        pub.put(pointcloud2(clouds[0]), attachment=ros2.encode_attachment(3, 0, rmw_gid("x"), "keyed"))
+        _, payload, attachment = q.next(out_key)
+        assert len(attachment) == 77 and attachment[1:16] == b"sequence_number"  # the keyed layout
+        rmw = ros2.decode_attachment(attachment)
+        assert rmw is not None and rmw.sequence_number == 1 and rmw.gid == rmw_gid(token)
+        assert ros2.typestore().deserialize_cdr(payload, ros2.DETECTION3D_ARRAY).header.frame_id == "velodyne"
+    finally:
+        assert w.terminate() == 0

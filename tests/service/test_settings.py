@@ -182,8 +182,28 @@ def test_ros2_topics_and_domain_from_env_and_flags(monkeypatch: pytest.MonkeyPat
         ({"ros2_topics": ["/lidar.top"]}, "ROS 2 name token"),
         ({"ros2_domain": 233}, "ros2_domain"),
         ({"ros2_output_topic": "/fsd/*"}, "ros2_output_topic"),
+        ({"ros2_autoware_topic": "/objects/2d"}, "ros2_autoware_topic"),
+        ({"ros2_topics": ["/a"], "ros2_autoware_topic": "fsd/detections"}, "give the two outputs"),
+        ({"ros2_topics": ["/a"], "ros2_distro": "iron"}, "ROS 2 distro 'iron' is not supported"),
+        ({"ros2_topics": ["/a"], "ros2_rmw_zenoh": "0.1.9"}, "predates the first jazzy release"),
+        ({"ros2_topics": ["/a"], "ros2_rmw_zenoh": "latest"}, "is not MAJOR.MINOR.PATCH"),
     ],
 )
 def test_bad_ros2_settings_are_startup_errors(overrides: dict, needle: str) -> None:
     with pytest.raises(StartupError, match=re.escape(needle)):
         load_worker_settings(**overrides)
+
+
+def test_ros2_distro_from_ros_distro_and_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ROS_DISTRO", raising=False)
+    s = load_worker_settings(ros2_topics=["/a"])
+    assert (s.ros2_distro, s.ros2_rmw_zenoh, s.ros2_autoware_topic) == ("jazzy", None, None)
+    assert (s.ros2_target().distro, s.ros2_target().attachment) == ("jazzy", "plain")
+    monkeypatch.setenv("ROS_DISTRO", "humble")  # a sourced ROS 2 environment says which distro
+    s = load_worker_settings(ros2_topics=["/a"], ros2_rmw_zenoh="0.1.1")
+    assert (s.ros2_target().distro, s.ros2_target().attachment) == ("humble", "keyed")
+    assert load_worker_settings(ros2_topics=["/a"], ros2_distro="kilted").ros2_target().distro == "kilted"
+    monkeypatch.setenv("ROS_DISTRO", "noetic")  # checked only for a worker with ROS 2 topics
+    assert load_worker_settings().ros2_distro == "noetic"
+    with pytest.raises(StartupError, match="noetic"):
+        load_worker_settings(ros2_topics=["/a"])
