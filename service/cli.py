@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
         "view", help="live Foxglove view of clouds, boxes, health and latency (WebSocket; --record to MCAP)"
     )
     _zenoh_flags(view)
+    for action in view._actions:
+        if action.dest == "mode":  # the view's own default (service/view.py, view_session_settings)
+            action.help = "session mode (default client: the endpoint routes every publisher's data to it)"
     view.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default 8765; 0: any)")
     view.add_argument(
         "--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1; 0.0.0.0 for all)"
@@ -191,6 +194,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", type=Path, metavar="FILE.mcap", help="also write every channel to this MCAP file"
     )
     view.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: never)")
+    view.add_argument(
+        "--ros2-domain",
+        type=int,
+        metavar="ID",
+        help="ROS domain whose sensor_msgs/msg/PointCloud2 topics are shown (default: ROS_DOMAIN_ID, else 0)",
+    )
 
     health = sub.add_parser("health", help="query worker health; exit 0 only when a worker is ready")
     _zenoh_flags(health)
@@ -338,7 +347,9 @@ def _command(args: argparse.Namespace) -> int:
     if args.command == "view":
         from service.view import run_view
 
-        return run_view(settings, args.port, args.host, args.record, args.duration)
+        return run_view(
+            settings, args.port, args.host, args.record, args.duration, ros2_domain=args.ros2_domain
+        )
     if args.command == "echo":
         from service.tools import run_echo
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import re
 import socket
+from collections.abc import Mapping
+from typing import Any
 
 import zenoh
 
@@ -50,9 +52,17 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return cfg
 
 
-def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a zenoh session or raise StartupError naming the endpoints that failed and what to check."""
+def open_session(settings: ZenohSettings, extra: Mapping[str, Any] | None = None) -> zenoh.Session:
+    """Open a zenoh session or raise StartupError naming the endpoints that failed and what to check.
+
+    extra: zenoh config keys set on top of the settings' config (``{"connect/timeout_ms": 1000}``).
+    """
     cfg = zenoh_config(settings)
+    try:
+        for key, value in (extra or {}).items():
+            cfg.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise StartupError(f"bad zenoh configuration (extra keys {dict(extra or {})}): {exc}") from None
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:

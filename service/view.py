@@ -1,11 +1,14 @@
 """Live view: the bus's clouds, boxes, health and latency as a Foxglove WebSocket server (and MCAP file).
 
-``fsd-service view`` joins the bus like the other tools and serves, with the ``foxglove-sdk`` package
-(WebSocket subprotocol ``foxglove.sdk.v1``):
+``fsd-service view`` joins the bus like the other tools (as a zenoh client by default, so that a worker it
+connects to routes every publisher's clouds to it) and serves, with the ``foxglove-sdk`` package:
 
 - ``/lidar/<sensor>/points``: ``foxglove.PointCloud`` of every cloud on ``lidar/*/points``, in the sensor's
   own frame (``frame_id`` of the cloud), every column as a float32 field (the wire bytes are passed as is:
   PointCloudV1 points are little-endian float32 rows, which is Foxglove's packed layout);
+- ``<ROS 2 topic>`` (e.g. ``/lidar/top``): ``foxglove.PointCloud`` of every ``sensor_msgs/msg/PointCloud2``
+  on the rmw_zenoh keys of one ROS domain, decoded with service.ros2 to x, y, z, intensity float32 in the
+  message's ``header.frame_id``;
 - ``/fsd/detections/<sensor>``: ``foxglove.SceneUpdate`` per DetectionsV1: it deletes the previous boxes
   and adds one entity per box (a cube coloured by class, a text ``<class> <score>`` above it), in the
   frame the boxes came in (the cloud's ``frame_id``), so clouds and boxes overlay without transforms;
@@ -13,6 +16,13 @@
 
 Channels of a sensor are created (and advertised) when its first message arrives. ``record`` writes the
 same channels to an MCAP file (``foxglove.open_mcap`` on the same context).
+
+Subprotocols: foxglove-sdk 0.30 accepts only ``foxglove.sdk.v1`` and answers HTTP 400 to a client that
+offers only ``foxglove.websocket.v1`` (the @foxglove/ws-protocol client and apps built on it). The two names
+carry the same framing today (the ws-protocol spec of ``foxglove.websocket.v1``: JSON text ops, binary
+messages with a 1-byte opcode), so the SDK server listens on a loopback port of its own and a small relay
+(``websockets``) serves the public port: it accepts either subprotocol and passes every frame, text or
+binary, unchanged in both directions (one SDK connection per client).
 
 Zenoh is an edge (docs/ARCHITECTURE.md §4.1): the zenoh callbacks only store the payload bytes and
 notify; a dispatcher thread decodes and logs to Foxglove. Clouds are latest-wins per sensor (a viewer wants
@@ -42,6 +52,16 @@ from service.codec import CloudRejected, CodecLimits, decode_cloud
 from service.settings import ClientSettings, StartupError
 from service.transport import open_session, sensor_from_key
 
+#: WebSocket subprotocols the view accepts, in order of preference (it picks the first one the client offers).
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
+#: The only one foxglove-sdk 0.30's own server accepts (the relay speaks it to the SDK).
+SDK_SUBPROTOCOL = "foxglove.sdk.v1"
+#: Largest message a client may send (subscribe / unsubscribe JSON are tiny; client publish is not offered).
+MAX_CLIENT_MESSAGE = 1 << 20
+#: Frames the relay buffers per client from the SDK server before it stops reading (TCP back-pressure then
+#: reaches the SDK server, which queues and drops per client as it does for a slow client).
+RELAY_QUEUE = 4
+
 #: RGBA per class name (alpha for the cube; the text is opaque); unknown classes get grey.
 CLASS_COLOURS: dict[str, tuple[float, float, float, float]] = {
     "car": (0.10, 0.55, 1.00, 0.45),
@@ -58,6 +78,8 @@ class ViewKeys:
     """Bus keys the view listens to (the worker's defaults)."""
 
     clouds: str = "lidar/*/points"
+    #: rmw_zenoh PointCloud2 keys (service.ros2 layout) or None; see ros2_cloud_key.
+    ros2_clouds: str | None = "0/**/sensor_msgs::msg::dds_::PointCloud2_/*"
     detections: str = "fsd/detections"
     health: str = "fsd/health"
     latency: str = "fsd/latency"
@@ -74,6 +96,15 @@ class ViewStats:
     overflow: int = 0
     invalid: int = 0
     last_invalid: str | None = None
+
+
+def ros2_cloud_key(domain: int = 0) -> str:
+    """Key expression of every rmw_zenoh ``sensor_msgs/msg/PointCloud2`` publisher in a ROS domain (any hash)."""
+    from service.ros2 import POINTCLOUD2, dds_type_name
+
+    if isinstance(domain, bool) or not isinstance(domain, int) or not 0 <= domain <= 232:
+        raise StartupError(f"ROS domain id {domain!r} is not an integer in [0, 232]")
+    return f"{domain}/**/{dds_type_name(POINTCLOUD2)}/*"
 
 
 def cloud_topic(sensor_id: str) -> str:
@@ -179,10 +210,84 @@ def _json_channel(topic: str, model: type[BaseModel], context: Any) -> Any:
     return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
 
 
+class SubprotocolRelay:
+    """A WebSocket server on (host, port) that accepts ``SUBPROTOCOLS`` and relays to the SDK server.
+
+    Each client connection gets its own connection to ``upstream`` (``ws://127.0.0.1:<sdk port>``, subprotocol
+    ``foxglove.sdk.v1``); every frame is passed unchanged, text as text and binary as binary, both ways. When
+    either side closes, both are closed. A client offering neither subprotocol gets HTTP 400, as from the SDK.
+    """
+
+    def __init__(self, host: str, port: int, upstream: str) -> None:
+        from websockets.sync.server import serve
+
+        self._upstream = upstream
+        self._server = serve(
+            self._relay,
+            host,
+            port,
+            subprotocols=list(SUBPROTOCOLS),  # type: ignore[arg-type]
+            compression=None,  # as the SDK server: frames are passed as they come
+            max_size=MAX_CLIENT_MESSAGE,
+        )
+        self._thread = threading.Thread(target=self._server.serve_forever, name="fsd-view-ws", daemon=True)
+        self._thread.start()
+
+    @property
+    def port(self) -> int:
+        return int(self._server.socket.getsockname()[1])
+
+    def _relay(self, client: Any) -> None:
+        from websockets.exceptions import WebSocketException
+        from websockets.sync.client import connect
+
+        try:
+            with connect(
+                self._upstream,
+                subprotocols=[SDK_SUBPROTOCOL],  # type: ignore[list-item]
+                compression=None,
+                max_size=None,  # clouds are larger than websockets' 1 MiB default
+                max_queue=RELAY_QUEUE,
+                open_timeout=5.0,
+                ping_interval=None,  # loopback
+            ) as upstream:
+                back = threading.Thread(
+                    target=_pump, args=(client, upstream), name="fsd-view-ws-in", daemon=True
+                )
+                back.start()
+                _pump(upstream, client)
+                back.join(10.0)
+        except (OSError, TimeoutError, WebSocketException) as exc:
+            client.close(1011, f"Foxglove server unavailable: {type(exc).__name__}")
+
+    def close(self) -> None:
+        """Stop accepting, close every client connection and wait (bounded) for the relay threads."""
+        done = threading.Thread(target=self._server.shutdown, daemon=True)
+        done.start()
+        done.join(10.0)
+        self._thread.join(5.0)
+
+
+def _pump(source: Any, sink: Any) -> None:
+    """Send every frame of source to sink until either closes; then close both."""
+    from websockets.exceptions import ConnectionClosed
+
+    try:
+        for frame in source:
+            sink.send(frame)
+    except ConnectionClosed:
+        pass
+    finally:
+        source.close()
+        sink.close()
+
+
 class LiveView:
     """The bus, shown in Foxglove: subscribers + a dispatcher thread + a WebSocket server (+ MCAP).
 
-    session: an open zenoh session (left open by ``close``). port 0 picks a free one (``self.port``).
+    session: an open zenoh session (left open by ``close``). port 0 picks a free one (``self.port``). The
+    WebSocket on (host, port) is the relay (either subprotocol); the SDK server itself listens on a free
+    loopback port (``self.sdk_port``, subprotocol ``foxglove.sdk.v1`` only).
     """
 
     def __init__(
@@ -203,7 +308,8 @@ class LiveView:
         self._session = session
         self._limits = limits
         self._cond = threading.Condition()
-        self._clouds: dict[str, tuple[str, bytes]] = {}  # sensor -> (key, payload): latest wins
+        # (kind, sensor or key) -> (key, payload), kind "clouds" or "ros2_clouds": latest wins per source
+        self._clouds: dict[tuple[str, str], tuple[str, bytes]] = {}
         self._small: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=max_queue)
         self._closed = False
         self._context = foxglove.Context()
@@ -216,9 +322,16 @@ class LiveView:
                 raise StartupError(f"cannot record to {record}: {exc}") from None
         try:
             self._server = foxglove.start_server(
-                name="fsd-service view", host=host, port=port, context=self._context
+                name="fsd-service view", host="127.0.0.1", port=0, context=self._context
             )
-        except Exception as exc:  # noqa: BLE001 - e.g. the port is taken
+        except Exception as exc:  # noqa: BLE001 - the SDK raises its own error type
+            if self._mcap is not None:
+                self._mcap.close()
+            raise StartupError(f"cannot start the Foxglove server: {exc}") from None
+        try:
+            self._relay = SubprotocolRelay(host, port, f"ws://127.0.0.1:{self.sdk_port}")
+        except OSError as exc:  # e.g. the port is taken
+            self._server.stop()
             if self._mcap is not None:
                 self._mcap.close()
             raise StartupError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
@@ -232,21 +345,34 @@ class LiveView:
             session.declare_subscriber(keys.health, self._on_small("health")),
             session.declare_subscriber(keys.latency, self._on_small("latency")),
         ]
+        if keys.ros2_clouds is not None:
+            self._subs.append(session.declare_subscriber(keys.ros2_clouds, self._on_ros_cloud))
 
     @property
     def port(self) -> int:
+        """The public WebSocket port (either subprotocol)."""
+        return self._relay.port
+
+    @property
+    def sdk_port(self) -> int:
+        """The SDK server's own loopback port (``foxglove.sdk.v1`` only)."""
         return int(self._server.port)
 
     # ------------------------------------------------------------------ zenoh threads: store and notify
     def _on_cloud(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
+        self._latest("clouds", sensor_from_key(self.keys.clouds, key), key, sample.payload.to_bytes())
+
+    def _on_ros_cloud(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)  # one rmw_zenoh publisher key per topic and type hash
+        self._latest("ros2_clouds", key, key, sample.payload.to_bytes())
+
+    def _latest(self, kind: str, source: str, key: str, payload: bytes) -> None:
         with self._cond:
-            self.stats.received["clouds"] += 1
-            sensor = sensor_from_key(self.keys.clouds, key)
-            if self._clouds.pop(sensor, None) is not None:
+            self.stats.received[kind] += 1
+            if self._clouds.pop((kind, source), None) is not None:
                 self.stats.replaced += 1
-            self._clouds[sensor] = (key, payload)
+            self._clouds[(kind, source)] = (key, payload)
             self._cond.notify()
 
     def _on_small(self, kind: str) -> Callable[[zenoh.Sample], None]:
@@ -273,8 +399,11 @@ class LiveView:
                 self._clouds.clear()
                 small = list(self._small)
                 self._small.clear()
-            for sensor, (key, payload) in clouds:
-                self._show_cloud(sensor, key, payload)
+            for (kind, source), (key, payload) in clouds:
+                if kind == "clouds":
+                    self._show_cloud(source, key, payload)
+                else:
+                    self._show_ros_cloud(key, payload)
             for kind, payload in small:
                 self._show_small(kind, payload)
 
@@ -306,6 +435,26 @@ class LiveView:
         )
         with self._cond:
             self.stats.shown["clouds"] += 1
+
+    def _show_ros_cloud(self, key: str, payload: bytes) -> None:
+        """A CDR PointCloud2 on an rmw_zenoh key: x, y, z, intensity float32 on the channel named by its topic."""
+        import numpy as np
+        from foxglove.channels import PointCloudChannel
+
+        from service.ros2 import decode_pointcloud2, parse_key
+
+        try:
+            topic = parse_key(key).topic
+            cloud = decode_pointcloud2(payload, self._limits)
+        except ValueError as exc:  # CloudRejected is one; parse_key raises it for a foreign key
+            self._invalid(f"{key}: {exc}")
+            return
+        points = np.ascontiguousarray(cloud.points, dtype="<f4").tobytes()
+        self._channel(topic, PointCloudChannel).log(
+            point_cloud(("x", "y", "z", "intensity"), points, cloud.frame_id, cloud.stamp_ns)
+        )
+        with self._cond:
+            self.stats.shown["ros2_clouds"] += 1
 
     def _show_small(self, kind: str, payload: bytes) -> None:
         from foxglove.channels import SceneUpdateChannel
@@ -341,7 +490,8 @@ class LiveView:
             self._closed = True
             self._cond.notify_all()
         self._thread.join(5.0)
-        self._server.stop()
+        self._server.stop()  # closes the relay's upstream connections, so their clients too
+        self._relay.close()
         if self._mcap is not None:
             self._mcap.close()
 
@@ -352,6 +502,54 @@ class LiveView:
         self.close()
 
 
+#: How long a view in the default client mode waits for the bus at start (the worker may still be loading),
+#: in tries of CONNECT_TRY_MS each (so SIGINT / SIGTERM stop the wait within about a try).
+CONNECT_WAIT_S = 60.0
+CONNECT_TRY_MS = 1000
+
+
+def view_session_settings(settings: ClientSettings) -> tuple[ClientSettings, dict[str, Any]]:
+    """The view's bus settings and extra zenoh config keys: a zenoh client unless a mode was chosen.
+
+    A peer does not forward between two other peers (and gossip scouting is off with multicast), so a view that
+    joined ``fsd-service run`` as a peer beside a peer publisher would get the worker's own outputs and no
+    cloud. A client of the worker (or of a router) gets every publisher's samples routed to it. Without
+    ``--mode`` / ``FSD_CLIENT_MODE`` or a zenoh config file, the view is a client whose open tries for
+    CONNECT_TRY_MS (run_view retries for CONNECT_WAIT_S: the README starts the worker, the publisher and the
+    view together, and the worker may not listen yet).
+    """
+    if "mode" in settings.model_fields_set or settings.zenoh_config is not None:
+        return settings, {}
+    client = settings.model_copy(update={"mode": "client"})
+    return client, {"connect/timeout_ms": CONNECT_TRY_MS}
+
+
+def _open_waiting(
+    settings: ClientSettings, extra: dict[str, Any], stop: threading.Event, out: TextIO
+) -> zenoh.Session | None:
+    """open_session; with extra (the default client), retried for CONNECT_WAIT_S. None: stopped meanwhile."""
+    if not extra:
+        return open_session(settings)
+    deadline = time.monotonic() + CONNECT_WAIT_S
+    said = False
+    while True:
+        try:
+            return open_session(settings, extra)
+        except StartupError:
+            if time.monotonic() > deadline:
+                raise
+        if not said:
+            print(
+                f"fsd-service view: waiting up to {CONNECT_WAIT_S:.0f} s for {list(settings.connect)} "
+                "(is `fsd-service run` or a router up?)",
+                file=out,
+                flush=True,
+            )
+            said = True
+        if stop.wait(0.2):
+            return None
+
+
 def run_view(
     settings: ClientSettings,
     port: int = 8765,
@@ -359,20 +557,42 @@ def run_view(
     record: Path | None = None,
     duration_s: float = 0.0,
     out: TextIO = sys.stderr,
+    ros2_domain: int | None = None,
 ) -> int:
-    """``fsd-service view``: serve the live view until SIGINT / SIGTERM (or ``duration_s`` > 0 passes)."""
+    """``fsd-service view``: serve the live view until SIGINT / SIGTERM (or ``duration_s`` > 0 passes).
+
+    ros2_domain: the ROS domain whose PointCloud2 topics are shown (None: ``ROS_DOMAIN_ID``, else 0).
+    """
+    import os
+
     from service.tools import _stop_on_signals
 
     if record is not None and record.exists():
         raise StartupError(f"{record} exists; pick another --record file (it is never overwritten)")
+    if ros2_domain is None:
+        text = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        try:
+            ros2_domain = int(text) if text else 0
+        except ValueError:
+            raise StartupError(f"ROS_DOMAIN_ID={text!r} is not an integer in [0, 232]") from None
+    keys = ViewKeys(ros2_clouds=ros2_cloud_key(ros2_domain))
+    settings, extra = view_session_settings(settings)
     stop = threading.Event()
     _stop_on_signals(stop)
-    with open_session(settings) as session, LiveView(session, port=port, host=host, record=record) as view:
+    opened = _open_waiting(settings, extra, stop, out)
+    if opened is None:
+        print("fsd-service view: stopped before the bus answered", file=out, flush=True)
+        return 0
+    with (
+        opened as session,
+        LiveView(session, port=port, host=host, record=record, keys=keys) as view,
+    ):
         where = f"ws://{host}:{view.port}"
         saved = f"; recording to {record}" if record is not None else ""
         print(
             f"fsd-service view: Foxglove live view on {where} (open it in Foxglove: Open connection, "
-            f"Foxglove WebSocket){saved}",
+            f"Foxglove WebSocket; subprotocol {' or '.join(SUBPROTOCOLS)}); zenoh {settings.mode} of "
+            f"{list(settings.connect)}; ROS 2 PointCloud2 of domain {ros2_domain}{saved}",
             file=out,
             flush=True,
         )
@@ -381,7 +601,8 @@ def run_view(
             pass
         s = view.stats
     shown = ", ".join(
-        f"{k} {s.shown[k]}/{s.received[k]}" for k in ("clouds", "detections", "health", "latency")
+        f"{k.replace('_', ' ').replace('ros2', 'ROS 2')} {s.shown[k]}/{s.received[k]}"
+        for k in ("clouds", "ros2_clouds", "detections", "health", "latency")
     )
     print(
         f"fsd-service view: shown/received {shown}; clouds replaced by newer {s.replaced}, "
