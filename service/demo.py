@@ -273,7 +273,7 @@ def _time_one_sweep(
     infer_ms = 0.0
     for _ in range(rounds):
         publish_clouds(session, clouds, 0.0, 1, wait_subscriber_s=10.0, log=None)
-        want, got = set(clouds), {}
+        want, got = set(clouds), dict[str, float]()
         deadline = time.monotonic() + timeout_s
         while set(got) != want:
             item = listener.get(0.2)

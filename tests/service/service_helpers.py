@@ -44,7 +44,11 @@ def small_cfg():
 
 
 def clean_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FSD_") and k != "ZENOH_CONFIG"}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("FSD_") and k not in ("ZENOH_CONFIG", "ROS_DISTRO")
+    }
     env["PYTHONPATH"] = str(ROOT)
     env["OMP_NUM_THREADS"] = "2"
     return env
