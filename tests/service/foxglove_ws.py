@@ -56,23 +56,31 @@ def first_messages(ws: Any, topics: set[str], timeout_s: float) -> tuple[dict[st
 
     Channels appear when their first message reaches the view, so advertisements may come at any time. A
     subscription the server answers with "unknown channel" (foxglove-sdk 0.30.3 advertises a channel a
-    moment before it files it for the client) is sent again, a bounded number of times. Fails naming what
+    moment before it files it for the client) is sent again 0.2 s later, a bounded number of times. Fails naming what
     was advertised and what arrived when ``timeout_s`` passes first.
     """
     channels: dict[str, dict] = {}  # topic -> advertised channel
     by_id: dict[int, str] = {}  # channel id -> topic
     subscribed: dict[int, str] = {}  # subscription id -> topic
+    again: dict[int, float] = {}  # subscription id -> when to send it again (after "unknown channel")
     got: dict[str, bytes] = {}
     retries = 0
     deadline = time.monotonic() + timeout_s
     while not topics <= got.keys():
-        left = deadline - time.monotonic()
+        now = time.monotonic()
+        left = deadline - now
         assert left > 0, (
             f"within {timeout_s} s: advertised {sorted(channels)}, messages on {sorted(got)}, "
             f"wanted {sorted(topics)} ({retries} re-subscriptions)"
         )
+        due = [i for i, when in again.items() if when <= now]
+        if due:
+            request = [{"id": i, "channelId": channels[subscribed[i]]["id"]} for i in due]
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": request}))
+            for i in due:
+                del again[i]
         try:
-            msg = ws.recv(timeout=min(left, 1.0))
+            msg = ws.recv(timeout=min(left, 0.1 if again else 1.0))
         except TimeoutError:
             continue
         if isinstance(msg, bytes):
@@ -83,31 +91,21 @@ def first_messages(ws: Any, topics: set[str], timeout_s: float) -> tuple[dict[st
             continue
         doc = json.loads(msg)
         if doc["op"] == "advertise":
-            new = []
+            request = []
             for channel in doc["channels"]:
                 channels[channel["topic"]] = channel
                 by_id[channel["id"]] = channel["topic"]
                 if channel["topic"] in topics and channel["topic"] not in subscribed.values():
-                    new.append(channel)
-            request = []
-            for channel in new:
-                sub_id = len(subscribed) + 1
-                subscribed[sub_id] = channel["topic"]
-                request.append({"id": sub_id, "channelId": channel["id"]})
+                    sub_id = len(subscribed) + 1
+                    subscribed[sub_id] = channel["topic"]
+                    request.append({"id": sub_id, "channelId": channel["id"]})
             if request:
                 ws.send(json.dumps({"op": "subscribe", "subscriptions": request}))
-        elif doc["op"] == "status" and "unknown channel" in doc.get("message", "").lower() and retries < 5:
+        elif doc["op"] == "status" and "unknown channel" in doc.get("message", "").lower() and retries < 50:
             found = re.search(r"(\d+)\D*$", doc["message"])
             if found and int(found.group(1)) in by_id:
                 topic = by_id[int(found.group(1))]
                 sub_id = next(i for i, t in subscribed.items() if t == topic)
-                ws.send(
-                    json.dumps(
-                        {
-                            "op": "subscribe",
-                            "subscriptions": [{"id": sub_id, "channelId": channels[topic]["id"]}],
-                        }
-                    )
-                )
+                again[sub_id] = time.monotonic() + 0.2  # once the server has filed the channel
                 retries += 1
     return channels, got
