@@ -124,7 +124,9 @@ def pct(values, q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
-def bench_overhead(checkpoint: str, device: str, num_points: int, frames: int) -> dict:
+def bench_overhead(
+    checkpoint: str, device: str, num_points: int, frames: int, worker_args: tuple[str, ...] = ()
+) -> dict:
     """Closed loop: end-to-end minus model time for num_points clouds, batch 1, no batching wait."""
     rng = np.random.default_rng(0)
     cloud = np.concatenate(
@@ -132,7 +134,15 @@ def bench_overhead(checkpoint: str, device: str, num_points: int, frames: int) -
          rng.uniform([10, -1, 0, 0], [14.5, 1, 1.6, 1], (5000, 4))]
     ).astype(np.float32)  # fmt: skip
     w = Worker(
-        checkpoint, device, "--max-batch", "1", "--max-wait-ms", "0", "--warmup-points", str(num_points)
+        checkpoint,
+        device,
+        "--max-batch",
+        "1",
+        "--max-wait-ms",
+        "0",
+        "--warmup-points",
+        str(num_points),
+        *worker_args,
     )
     try:
         pub = w.session.declare_publisher(
@@ -236,6 +246,11 @@ def main(argv: list[str] | None = None) -> int:
         "--stream-points", type=int, default=20_000, help="points per simulated streaming cloud"
     )
     parser.add_argument("--parts", default="overhead,sensors,batch")
+    parser.add_argument(
+        "--worker-args",
+        default="",
+        help="extra `fsd-service run` flags for the overhead part's worker (one string)",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_service.json")
     args = parser.parse_args(argv)
 
@@ -251,7 +266,9 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint": ckpt,
     }
     if "overhead" in parts:
-        r = bench_overhead(ckpt, args.device, args.points, args.overhead_frames)
+        r = bench_overhead(
+            ckpt, args.device, args.points, args.overhead_frames, tuple(args.worker_args.split())
+        )
         result["overhead"] = r
         print(f"\n== service overhead, {r['points']} points, {r['frames']} frames, closed loop (ms) ==")
         print(f"e2e p50 {r['e2e_ms_p50']:.2f} | model p50 {r['infer_ms_p50']:.2f} | overhead p50 "

@@ -221,8 +221,9 @@ class WorkerSettings(ZenohSettings):
     heap_trim_period_s: float = Field(
         1.0,
         ge=0.0,
-        description="Return freed heap memory to the OS (glibc malloc_trim) at most once per this many seconds, "
-        "between batches, so RSS follows live memory; 0 turns it off, s.",
+        description="Return freed heap memory to the OS (glibc malloc_trim) at most once per this many seconds "
+        "while no cloud waits (and under continuous load at most every 30 s, or this period if longer), so RSS "
+        "follows live memory; 0 turns it off, s.",
     )
     sharding: Literal["dynamic", "static"] = Field(
         "dynamic",

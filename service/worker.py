@@ -496,9 +496,11 @@ class Worker:
             )
             if batch:
                 self._run_batch(batch)
-                self._heap.maybe_trim()  # between batches: RSS follows live memory (service.memory)
+                self._heap.maybe_trim()  # under continuous load: rarely (service.memory)
             elif self._draining.is_set():
                 return
+            else:
+                self._heap.maybe_trim(idle=True)  # no cloud for a poll interval: RSS follows live memory
 
     def _transform_for(self, sensor_id: str, item: _Inbound) -> SensorTransform:
         """The sensor's transform into the canonical frame: its settings entry, else its mount estimate.
