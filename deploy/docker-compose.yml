@@ -5,7 +5,7 @@
 #   replay   `fsd-service publish` of simulated clouds on lidar/<sensor>/points (role "publisher")
 #   monitor  `fsd-service echo`: prints detections, latency and health (role "monitor")
 #
-# Services are configured only through FSD_* environment variables (see the README's Deploy section) and a
+# Services are configured only through FSD_* environment variables (see docs/DEPLOY.md) and a
 # zenoh client config mounted as a secret. Variables named DEPLOY_* are read by compose itself (from the
 # shell or an `.env` file next to this file, see env.example): image tags, where the secrets come from,
 # the published router address.
