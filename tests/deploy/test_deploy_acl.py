@@ -241,8 +241,8 @@ ROS_TOKEN_KEY = "@ros2_lv/0/robotzid/0/1/MP/%/%/lidar%top/sensor_msgs::msg::dds_
 
 
 def _ros2_granted_acl() -> dict:
-    """router.json5's ACL with the README's grant: the ros2-* rules for a robot (here the publisher
-    user) and for the workers."""
+    """router.json5's ACL with the grant of docs/DEPLOY.md ("ROS 2 robots"): the ros2-* rules for a robot
+    (here the publisher user) and for the workers."""
     acl = config_json(read_config(ROUTER_CONFIG), "access_control")
     ros2 = [r["id"] for r in acl["rules"] if r["id"].startswith("ros2-")]
     assert ros2 == ["ros2-write", "ros2-write-matching", "ros2-read", "ros2-read-delivery"]

@@ -266,12 +266,15 @@ def test_dockerfile_copies_only_what_exists_and_is_not_dockerignored() -> None:
     assert not _dockerignored("fsd/weights/cpu.pt"), "the shipped weights must reach the image"
 
 
-def test_readme_deploy_section_documents_every_env_var() -> None:
+def test_deploy_doc_documents_every_env_var() -> None:
+    """docs/DEPLOY.md (where the README's Deploy section points) names every FSD_* setting of the worker and tools."""
     readme = (ROOT / "README.md").read_text()
-    assert "\n## Deploy" in readme, "README has no Deploy section"
-    section = readme[readme.index("\n## Deploy") :]
+    assert "\n## Deploy" in readme and "docs/DEPLOY.md" in readme[readme.index("\n## Deploy") :], (
+        "README's Deploy section must point to docs/DEPLOY.md"
+    )
+    doc = (ROOT / "docs" / "DEPLOY.md").read_text()
     names = settings_env_vars()
-    missing = sorted(n for n in names["worker"] | names["client"] if f"`{n}`" not in section)
-    assert not missing, f"README Deploy section lacks {missing}"
+    missing = sorted(n for n in names["worker"] | names["client"] if f"`{n}`" not in doc)
+    assert not missing, f"docs/DEPLOY.md lacks {missing}"
     for word in ("--scale fsd=", "docker-compose.tls.yml", "docker-compose.gpu.yml", "DEVELOPMENT"):
-        assert word in section, word
+        assert word in doc, word
