@@ -23,7 +23,10 @@ from typing import Literal
 
 import zenoh
 
+from service.settings import StartupError, WorkerSettings
+
 Sharding = Literal["dynamic", "static"]
+SHARDING_KEY = "fsd/sharding"  # liveliness: fsd/sharding/<input key hash>/<static|dynamic>/<worker_id>
 
 
 def rendezvous_weight(worker_id: str, sensor_id: str) -> int:
@@ -173,3 +176,53 @@ class StaticOwnership:
 
 
 Ownership = Membership | StaticOwnership
+
+
+# --------------------------------------------------------------------------- liveliness at start-up (zenoh)
+def claim_input_key(
+    liveliness: zenoh.Liveliness, settings: WorkerSettings, timeout_s: float = 1.0
+) -> zenoh.LivelinessToken:
+    """Refuse to start next to a worker of the other sharding kind on the same input key; then say ours.
+
+    Static workers do not join the dynamic pool, so a dynamic and a static worker on one input key would
+    both process its sensors (every frame twice). Each worker holds the liveliness token
+    ``fsd/sharding/<hash of input_key>/<sharding>/<worker_id>`` (returned; undeclare it when stopping); a
+    worker that finds a token of the other kind at start-up raises StartupError. (Two workers starting
+    within the same instant can still miss each other; overlapping but different keys are not detected:
+    give the two kinds disjoint key spaces.)
+    """
+    s = settings
+    digest = hashlib.blake2b(s.input_key.encode(), digest_size=8).hexdigest()
+    other = "static" if s.sharding == "dynamic" else "dynamic"
+    found = []
+    for reply in liveliness.get(f"{SHARDING_KEY}/{digest}/{other}/*", timeout=timeout_s):
+        if reply.ok is not None:
+            found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    if found:
+        raise StartupError(
+            f"{other} worker(s) {sorted(found)} already serve input key {s.input_key!r}; a {s.sharding} worker "
+            "on the same key would process the same sensors again. Give static and dynamic workers disjoint "
+            "input keys (docs/SCALING.md)."
+        )
+    return liveliness.declare_token(f"{SHARDING_KEY}/{digest}/{s.sharding}/{s.worker_id}")
+
+
+def join_pool(
+    liveliness: zenoh.Liveliness, membership: Membership, timeout_s: float = 2.0
+) -> zenoh.Subscriber:
+    """Watch the pool's tokens (history subscriber, returned), then list the live ones once before intake.
+
+    The subscriber's history arrives asynchronously; the get makes sure the first cloud is already judged
+    against the full member set (otherwise a joining worker would briefly think it owns everything).
+    """
+    pattern = f"{membership.membership_key}/*"
+    subscriber = liveliness.declare_subscriber(pattern, membership.on_sample, history=True)
+    since_ns = time.monotonic_ns()
+    found = []
+    for reply in liveliness.get(pattern, timeout=timeout_s):
+        if reply.ok is not None:
+            member = worker_from_key(membership.membership_key, str(reply.ok.key_expr))
+            if member is not None:
+                found.append(member)
+    membership.seed(found, since_ns)
+    return subscriber

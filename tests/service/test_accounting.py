@@ -41,13 +41,13 @@ def _worker() -> tuple[Worker, io.StringIO]:
 
 
 def _send(w: Worker, sensor: str, payload: bytes) -> None:
-    w._on_cloud(_Sample(f"lidar/{sensor}/points", _Payload(payload)))
+    w.intake.on_cloud(_Sample(f"lidar/{sensor}/points", _Payload(payload)))
 
 
 def _errors(w: Worker) -> list[ErrorV1]:
     out = []
-    while not w._outbox.empty():
-        kind, item = w._outbox.get_nowait()
+    while not w.outbox.queue.empty():
+        kind, item = w.outbox.queue.get_nowait()
         if kind == "error":
             out.append(item)
     return out
@@ -89,7 +89,7 @@ def test_payload_speaking_for_another_sensor_is_rejected() -> None:
         "fuzz",
     )
     assert _stats(w, "fuzz").rejected == 1 and _stats(w, "good").queue_depth == 1
-    assert [sid for sid, _ in w._inbox.take(8)] == ["good"]  # only the honest cloud reaches the model
+    assert [sid for sid, _ in w.inbox.take(8)] == ["good"]  # only the honest cloud reaches the model
 
 
 def test_sensor_id_with_a_slash_is_rejected() -> None:
@@ -115,14 +115,14 @@ def test_failing_error_builder_still_counts_and_reports(monkeypatch: pytest.Monk
 
 
 def test_when_even_the_minimal_error_fails_the_message_is_still_counted(monkeypatch) -> None:
-    import service.worker as worker_module
+    import service.intake as intake_module
 
     def broken(self, *args, **kwargs):
         raise ValueError("cannot build this error")
 
     monkeypatch.setattr(codec.CloudRejected, "to_error", broken)
     w, _ = _worker()
-    monkeypatch.setattr(worker_module, "ErrorV1", None)  # calling it raises TypeError
+    monkeypatch.setattr(intake_module, "ErrorV1", None)  # calling it raises TypeError
     _send(w, "y", b"\x93not msgpack")
     assert _errors(w) == []
     s = _stats(w, "y")

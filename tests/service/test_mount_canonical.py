@@ -34,8 +34,8 @@ def _feed(w: Worker, sensor: str, clouds, frame_id: str | None = None) -> list:
     out = []
     for seq, fr in enumerate(clouds):
         _send(w, sensor, encode_cloud(fr.points, sensor, frame_id or fr.frame_id, 1, seq))
-        for sid, item in w._inbox.take(8):
-            out.append(w._transform_for(sid, item))
+        for sid, item in w.inbox.take(8):
+            out.append(w.loop.transform_for(sid, item))
     assert _errors(w) == []
     return out
 
@@ -44,14 +44,16 @@ def test_canonical_clouds_get_the_identity_without_an_estimate_or_a_warning(clou
     w = Worker(load_worker_settings(worker_id="c", sharding="static"), log=io.StringIO())
     transforms = _feed(w, "sim", clouds)
     assert len(transforms) == len(clouds) and all(t.is_identity for t in transforms)
-    assert w._mounts.get("sim", "lidar/sim/points").calibrator is None  # nothing was estimated
+    assert w.loop.mounts.get("sim", "lidar/sim/points").calibrator is None  # nothing was estimated
     s = _stats(w, "sim")
     assert not s.unconfigured, s  # the identity is the right transform: no "boxes may be wrong" flag
     m = s.mount
     assert (m.source, m.status, m.applied, m.num_clouds) == ("off", "off", True, 0), m
     assert (m.height_m, m.roll_deg, m.pitch_deg, m.intensity_scale) == (0.0, 0.0, 0.0, 1.0), m
     assert "canonical" in m.reason
-    assert w._log.getvalue() == ""  # no "estimated mount above_sensor: ... using the identity transform"
+    assert (
+        w.log.stream.getvalue() == ""
+    )  # no "estimated mount above_sensor: ... using the identity transform"
 
 
 def test_the_same_clouds_in_a_sensor_frame_are_still_estimated(clouds) -> None:
@@ -60,7 +62,7 @@ def test_the_same_clouds_in_a_sensor_frame_are_still_estimated(clouds) -> None:
     _feed(w, "raw", clouds, frame_id="velodyne")
     m = _stats(w, "raw").mount
     assert (m.source, m.status, m.applied, m.num_clouds) == ("estimated", "above_sensor", False, 3), m
-    log = w._log.getvalue()
+    log = w.log.stream.getvalue()
     assert "warning: sensor 'raw'" in log and "above_sensor" in log and "identity" in log, log
 
 

@@ -73,15 +73,15 @@ def test_unconfigured_sensor_is_flagged_in_health_and_logged_once(calibrate: boo
     for sid in ("kitti", "raw", "raw"):
         _send(w, sid, _good(sid))
     assert _errors(w) == []
-    for sid, item in w._inbox.take(8):
+    for sid, item in w.inbox.take(8):
         for _ in range(3):  # every cloud is fitted while the estimate is not ok: the status does not change
-            w._transform_for(sid, item)
+            w.loop.transform_for(sid, item)
     kitti, raw = _stats(w, "kitti"), _stats(w, "raw")
     assert (kitti.unconfigured, raw.unconfigured) == (False, True)
     assert (kitti.mount.source, kitti.mount.status, kitti.mount.applied) == ("settings", "ok", True)
     assert kitti.mount.height_m == 1.73 and kitti.mount.intensity_scale == 1.0
     assert raw.mount.source == ("estimated" if calibrate else "off") and not raw.mount.applied
-    log = w._log.getvalue()
+    log = w.log.stream.getvalue()
     assert "kitti" not in log
     if calibrate:
         assert (raw.mount.status, raw.mount.num_clouds) == ("no_ground", 3), raw.mount
@@ -100,16 +100,16 @@ def test_a_failing_mount_estimate_keeps_serving(monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setattr(MountCalibrator, "update", broken)
     w = Worker(load_worker_settings(worker_id="f", sharding="static"), log=io.StringIO())
     _send(w, "raw", _good("raw"))
-    ((sid, item),) = w._inbox.take(8)
+    ((sid, item),) = w.inbox.take(8)
     for _ in range(2):
-        assert w._transform_for(sid, item).is_identity
+        assert w.loop.transform_for(sid, item).is_identity
     raw = _stats(w, "raw")
     assert raw.unconfigured and (raw.mount.source, raw.mount.status, raw.mount.applied) == (
         "estimated",
         "pending",
         False,
     )
-    log = w._log.getvalue()
+    log = w.log.stream.getvalue()
     assert log.count("mount estimate of sensor 'raw' failed (RuntimeError: boom)") == 1, log
 
 
