@@ -234,6 +234,96 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# ------------------------------------------------------------------------------------------ fsd bench range
+def build_bench_range_parser() -> argparse.ArgumentParser:
+    """`fsd bench range` parses its own options (``_main`` dispatches it before the main parser)."""
+    import fsd.bench.range as range_bench  # torch: only `fsd bench range` pays for it
+    from fsd.bench.range import DENSE_PRESETS, SPARSITIES
+
+    p = Parser(prog="fsd bench range", description=str(range_bench.__doc__).splitlines()[0])
+    p.add_argument("--ranges", default="50,75,100,150,200", help="perception ranges R (|x|,|y| <= R), metres")
+    p.add_argument(
+        "--input", default=None, help="point file (default: the AV2 sweep in ../shared when present)"
+    )
+    p.add_argument("--format", default=None, help="reader format of --input (default: inferred)")
+    p.add_argument(
+        "--sim-seeds",
+        default=None,
+        help="seeds of simulated 200 m scenes, comma-separated (default: none, or 0 when there is no real input)",
+    )
+    p.add_argument("--no-real", action="store_true", help="skip the real sweep (simulated scenes only)")
+    p.add_argument("--runs", type=int, default=3, help="timed forwards per (model, range)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed forwards before timing")
+    p.add_argument("--device", default="cpu", help=DEVICE_HELP)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads on CPU (1: robust on a shared machine, where 2 OpenMP threads on 2 busy "
+        "cores slow FSD's many small ops by up to 6x; 2 on an idle machine)",
+    )
+    p.add_argument(
+        "--sparsity",
+        default="none",
+        help=f"comma-separated subset of {','.join(SPARSITIES)} (Table 4: all three)",
+    )
+    p.add_argument("--fsd", default="cpu", help="FSD preset (its shipped weights when present) or checkpoint")
+    p.add_argument(
+        "--fsd-fg-cap",
+        type=int,
+        default=None,
+        help="foreground points per class when FSD has random weights (default: the preset's cap / classes)",
+    )
+    p.add_argument("--dense-preset", default="cpu", choices=sorted(DENSE_PRESETS))
+    p.add_argument("--json", required=True, help="output JSON path")
+    p.add_argument("--png", default=None, help="output plot path (latency and memory vs range)")
+    return p
+
+
+def bench_range_main(argv: list[str] | None = None) -> int:
+    """`fsd bench range` (fsd.bench.range): parse, check, run, write the JSON (and PNG), print the table."""
+    from fsd.bench.range import SPARSITIES, format_table, load_inputs, plot, run_benchmark
+    from fsd.ops.hardware import machine_info
+
+    args = build_bench_range_parser().parse_args(argv)
+    try:
+        ranges = [float(r) for r in args.ranges.split(",") if r.strip()]
+        seeds = [int(s) for s in (args.sim_seeds or "").split(",") if s.strip()]
+    except ValueError as exc:
+        print(f"fsd bench range: --ranges / --sim-seeds: {exc}", file=sys.stderr)
+        return 2
+    sparsities = [s.strip() for s in args.sparsity.split(",") if s.strip()]
+    bad = [s for s in sparsities if s not in SPARSITIES]
+    if bad or not ranges:
+        print(
+            f"fsd bench range: --sparsity must be a subset of {SPARSITIES} (got {bad}); --ranges must not be empty",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        inputs = load_inputs(args.input, args.format, seeds, real=not args.no_real)
+        if args.sim_seeds is None and not inputs:
+            inputs = load_inputs(None, None, [0], real=False)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"fsd bench range: {exc}", file=sys.stderr)
+        return 2
+    if not inputs:
+        print(
+            "fsd bench range: no input (no --input, no AV2 sweep found, --sim-seeds empty)", file=sys.stderr
+        )
+        return 2
+    report = run_benchmark(inputs, ranges, sparsities, args)
+    report["command"] = " ".join(["fsd bench range", *(sys.argv[1:] if argv is None else argv)])
+    report["machine"] = machine_info()
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+    print(format_table(report))
+    if args.png:
+        plot(report, args.png)
+    print(f"wrote {args.json}" + (f" and {args.png}" if args.png else "") + f" in {report['wall_s']:.0f} s")
+    return 0
+
+
 #: Exit status when stdout is closed before we are done (``fsd detect ... | head``): 128 + SIGPIPE, what
 #: the shell reports for a tool that SIGPIPE ended.
 EXIT_BROKEN_PIPE = 141
@@ -265,8 +355,6 @@ def _prog(argv: list[str]) -> str:
 
 def _main(argv: list[str]) -> int:
     if argv[:2] == ["bench", "range"]:
-        from fsd.bench_range import main as bench_range_main
-
         return bench_range_main(argv[2:])
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -320,7 +408,7 @@ def _main(argv: list[str]) -> int:
         failed = detect_files(args, lambda text: print(text, flush=True))
         return 1 if failed else 0
     if args.command == "bench" and args.bench == "latency":
-        from fsd.bench_latency import run_latency
+        from fsd.bench.latency import run_latency  # torch: only `fsd bench latency` pays for it
 
         result = run_latency(args)
         text = json.dumps(result, indent=2)

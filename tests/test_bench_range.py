@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from fsd.bench_range import main
+from fsd.cli import bench_range_main as main
 
 
 def test_bench_range_times_both_models_and_measures_their_memory(tmp_path):

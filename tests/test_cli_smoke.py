@@ -57,7 +57,7 @@ def test_version_flag_prints_the_version(script: str) -> None:
 def _parsers(script: str) -> dict[str, argparse.ArgumentParser]:
     """Every (sub)command's parser of a CLI by its prog ("fsd", "fsd detect", "fsd bench latency", ...)."""
     if script == "fsd":
-        from fsd.bench_range import build_parser as bench_range_parser
+        from fsd.cli import build_bench_range_parser as bench_range_parser
         from fsd.cli import build_parser
     else:
         from service.cli import build_parser
