@@ -20,8 +20,8 @@ def main() -> None:
     from fsd.data.sources import eval_frames
     from fsd.detector import load_model
     from fsd.model.fsd import FSD
+    from fsd.model.targets import first_containing_box
     from fsd.ops.boxes import iou_3d_aligned
-    from fsd.targets import first_containing_box
     from fsd.train import frames_to_batch
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

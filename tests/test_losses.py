@@ -1,4 +1,4 @@
-"""The basic losses of fsd/losses.py against hand formulas: sigmoid focal loss, the soft-label BCE and the
+"""The basic losses of fsd/model/losses.py against hand formulas: sigmoid focal loss, the soft-label BCE and the
 paper's IoU score target."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fsd.losses import iou_soft_label, sigmoid_focal_loss, soft_bce_with_logits
+from fsd.model.losses import iou_soft_label, sigmoid_focal_loss, soft_bce_with_logits
 
 
 def _focal_by_hand(x: float, t: float, alpha: float, gamma: float) -> float:

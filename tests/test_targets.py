@@ -1,4 +1,4 @@
-"""fsd/targets.py against slow, obvious loops: the first containing box of each point, and the best
+"""fsd/model/targets.py against slow, obvious loops: the first containing box of each point, and the best
 same-sample, same-class match of each proposal (3D IoU by shapely)."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from shapely.geometry import Polygon
 
+from fsd.model.targets import first_containing_box, match_proposals
 from fsd.model.types import Targets
-from fsd.targets import first_containing_box, match_proposals
 
 
 def _inside(point: np.ndarray, box: np.ndarray) -> bool:

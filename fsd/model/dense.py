@@ -24,9 +24,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsd.config import FSDConfig
-from fsd.losses import zero_loss
 from fsd.model.box_head import decode_box, encode_box
 from fsd.model.fsd import StageTimer
+from fsd.model.losses import zero_loss
 from fsd.model.types import BoxPredictions, FSDOutput, PointBatch, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev

@@ -18,14 +18,15 @@ import torch
 from torch import Tensor, nn
 
 from fsd.config import FSDConfig
-from fsd.losses import box_losses, correction_losses, segmentation_losses, zero_loss
 from fsd.model.box_head import BoxHead, decode_box
 from fsd.model.group_correction import GroupCorrection, decode_residual
 from fsd.model.grouping import group_points
 from fsd.model.layers import LinNormAct
+from fsd.model.losses import box_losses, correction_losses, segmentation_losses, zero_loss
 from fsd.model.seg_vote_head import SegVoteHead, decode_vote
 from fsd.model.sir import SIR, Part
 from fsd.model.sst import SparseWindowEncoder
+from fsd.model.targets import first_containing_box
 from fsd.model.types import BoxPredictions, FSDOutput, Groups, PointBatch, PointStage, StageOutputs, Targets
 from fsd.model.voxel_encoder import DynamicVoxelEncoder
 from fsd.ops.boxes import batched_nms_bev
@@ -33,7 +34,6 @@ from fsd.ops.hardware import cpu_bf16_native
 from fsd.ops.runs import rank_within
 from fsd.ops.segment import broadcast, segment_max, segment_mean
 from fsd.ops.voxelize import voxel_centers, voxelize
-from fsd.targets import first_containing_box
 
 
 class StageTimer:

@@ -12,8 +12,8 @@ import torch
 from fsd_helpers import TINY, batch_of, permissive
 
 from fsd.config import CPU, config_from_dict, config_to_dict
-from fsd.losses import segmentation_losses
 from fsd.model.fsd import FSD
+from fsd.model.losses import segmentation_losses
 from fsd.model.seg_vote_head import SegVoteHead, encode_vote
 from fsd.model.types import BoxPredictions
 

@@ -12,8 +12,8 @@ from torch import Tensor
 from fsd.model.box_head import direction_loss, encode_box
 from fsd.model.group_correction import decode_residual, encode_residual, reversed_target
 from fsd.model.seg_vote_head import decode_vote, encode_vote
+from fsd.model.targets import match_proposals
 from fsd.ops.boxes import iou_3d_aligned
-from fsd.targets import match_proposals
 
 if TYPE_CHECKING:
     from fsd.config import FSDConfig
