@@ -8,6 +8,8 @@ results are cast back to the input dtype; the device always comes from the input
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -84,29 +86,40 @@ def points_in_boxes_mask(points: Tensor, boxes: Tensor) -> Tensor:
     return out
 
 
-def points_in_boxes_pairs(
-    points: Tensor,
-    point_batch: Tensor,
-    boxes: Tensor,
-    box_batch: Tensor,
-    max_points_per_box: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """Sparse membership: every (point, box) pair with the point inside the box and the same batch index.
+@dataclass(frozen=True)
+class _PairGrid:
+    """The BEV grid that points_in_boxes_pairs searches: float64 geometry, x-cells of width ``cell``.
 
-    points: [N, 3+] metres; point_batch: [N] int64; boxes: [M, 7]; box_batch: [M] int64.
-    Returns (point_idx [P] int64, box_idx [P] int64) sorted by box, then point. With max_points_per_box,
-    each box keeps that many of its points chosen by a fixed hash of the point's index within its sample
-    (`spread_order`):
-    deterministic, and spread over the whole box, where the first points by index would be one scan-line
-    segment (LiDAR clouds are stored in beam/azimuth order). Never allocates N x M: points are
-    sorted by (batch, x-cell, y) and each box searches the y-interval of its axis-aligned bounding rectangle in
-    the x-cells it overlaps. Host syncs: candidate counts (for chunking).
+    Per point [N]: ``pts`` (x, y, z), ``point_batch``, x-cell ``ix`` and y-cell ``iy``. Per box [M]: ``bx``,
+    ``box_batch``, ``cos_b``/``sin_b``/``half`` (the inclusive test's parameters), the half extents ``hx``/``hy``
+    of its axis-aligned bounding rectangle (+ margin), and the x-cells ``ix_lo..ix_hi`` that rectangle overlaps
+    (clamped to the grid).
     """
-    device = points.device
-    empty = torch.zeros(0, dtype=torch.int64, device=device)
-    num_points, num_boxes = points.shape[0], boxes.shape[0]
-    if num_points == 0 or num_boxes == 0:
-        return empty, empty.clone()
+
+    pts: Tensor
+    point_batch: Tensor
+    bx: Tensor
+    box_batch: Tensor
+    cos_b: Tensor
+    sin_b: Tensor
+    half: Tensor
+    hx: Tensor
+    hy: Tensor
+    cell: float
+    x0: float
+    y0: float
+    y_span: float
+    x_cells: int
+    y_cells: int
+    ix: Tensor
+    iy: Tensor
+    ix_lo: Tensor
+    ix_hi: Tensor
+    num_samples: int
+
+
+def _pair_grid(points: Tensor, point_batch: Tensor, boxes: Tensor, box_batch: Tensor) -> _PairGrid:
+    """Lay the grid over non-empty points [N, 3+] and boxes [M, 7]: the cell width follows the boxes' sizes."""
     pts = points[:, :3].to(torch.float64)  # [N, 3]
     bx = boxes.to(torch.float64)  # [M, 7]
     point_batch = point_batch.to(torch.int64)
@@ -124,147 +137,265 @@ def points_in_boxes_pairs(
     y_span = float(pts[:, 1].max()) - y0 + 1.0
     x_cells = int((float(pts[:, 0].max()) - x0) // cell) + 1
     ix = torch.floor((pts[:, 0] - x0) / cell).to(torch.int64)  # [N]
-    # Only points in BEV cells that some box's rectangle touches can be inside a box: mark those cells in a
-    # small occupancy grid (batch, x-cell, y-cell) and sort just their points (most of a scene is far from boxes)
     y_cells = int(y_span // cell) + 1
     iy = torch.floor((pts[:, 1] - y0) / cell).to(torch.int64)  # [N]
     # For each box, the x-cells its rectangle overlaps (clamped to the occupied range).
     ix_lo = torch.floor((bx[:, 0] - hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
     ix_hi = torch.floor((bx[:, 0] + hx - x0) / cell).to(torch.int64).clamp_(0, x_cells - 1)  # [M]
     num_samples = int(torch.maximum(point_batch.max(), box_batch.max())) + 1
-    if num_samples * x_cells * y_cells <= MAX_OCCUPANCY_CELLS:
+    return _PairGrid(
+        pts, point_batch, bx, box_batch, cos_b, sin_b, half, hx, hy, cell, x0, y0, y_span, x_cells, y_cells,
+        ix, iy, ix_lo, ix_hi, num_samples,
+    )  # fmt: skip
+
+
+def _near_points(g: _PairGrid) -> Tensor:
+    """Phase 1, occupancy grid: indices [N'] of the points in BEV cells that some box's rectangle touches.
+
+    Only those can be inside a box: the cells are marked in a small occupancy grid (batch, x-cell, y-cell)
+    and just their points are sorted (most of a scene is far from boxes). Every point when the grid would
+    exceed MAX_OCCUPANCY_CELLS.
+    """
+    if g.num_samples * g.x_cells * g.y_cells <= MAX_OCCUPANCY_CELLS:
         occupied = _box_cells(
-            bx, hy, box_batch, ix_lo, ix_hi, y0, cell, x_cells, y_cells, num_samples
+            g.bx, g.hy, g.box_batch, g.ix_lo, g.ix_hi, g.y0, g.cell, g.x_cells, g.y_cells, g.num_samples
         )  # [S * X * Y] bool
-        near = torch.nonzero(occupied[(point_batch * x_cells + ix) * y_cells + iy]).flatten()  # [N']
-    else:
-        near = torch.arange(num_points, device=device)
-    if near.shape[0] == 0:
-        return empty, empty.clone()
-    # One integer key: (batch, x-cell) major, y in quanta of cell / Y_QUANTA_PER_CELL minor. An integer sort is
-    # several times faster than a float64 one (int32 where the keys fit). The queries' y-ranges widen to whole
-    # quanta, so the candidates are a superset and the exact test below decides.
-    quantum = cell / Y_QUANTA_PER_CELL
-    y_quanta = int(y_span / quantum) + 2
-    key_dtype = torch.int32 if num_samples * x_cells * y_quanta < (1 << 31) else torch.int64
-    row = point_batch.index_select(0, near) * x_cells + ix.index_select(0, near)  # [N']
-    yq = torch.floor((pts.index_select(0, near)[:, 1] - y0) / quantum).to(
+        return torch.nonzero(occupied[(g.point_batch * g.x_cells + g.ix) * g.y_cells + g.iy]).flatten()
+    return torch.arange(g.pts.shape[0], device=g.pts.device)
+
+
+@dataclass(frozen=True)
+class _SortedPoints:
+    """The near points sorted by one integer key: (batch, x-cell) major, y in quanta of ``quantum`` minor.
+
+    ``order`` [N'] maps a sorted position to its point index; ``sorted_key`` [N'] holds the keys.
+    """
+
+    sorted_key: Tensor
+    order: Tensor
+    quantum: float
+    y_quanta: int
+    key_dtype: torch.dtype
+
+
+def _sort_points(g: _PairGrid, near: Tensor) -> _SortedPoints:
+    """Phase 2a: sort the near points [N'] by their key.
+
+    An integer sort is several times faster than a float64 one (int32 where the keys fit). The queries'
+    y-ranges widen to whole quanta, so the candidates are a superset and the exact test decides.
+    """
+    quantum = g.cell / Y_QUANTA_PER_CELL
+    y_quanta = int(g.y_span / quantum) + 2
+    key_dtype = torch.int32 if g.num_samples * g.x_cells * y_quanta < (1 << 31) else torch.int64
+    row = g.point_batch.index_select(0, near) * g.x_cells + g.ix.index_select(0, near)  # [N']
+    yq = torch.floor((g.pts.index_select(0, near)[:, 1] - g.y0) / quantum).to(
         torch.int64
     )  # [N'] in [0, y_quanta)
     sorted_key, order = torch.sort((row * y_quanta + yq).to(key_dtype))
     order = near.index_select(0, order)  # sorted position -> point index
+    return _SortedPoints(sorted_key, order, quantum, y_quanta, key_dtype)
 
-    outside_x = (bx[:, 0] + hx < x0) | (bx[:, 0] - hx - x0 >= x_cells * cell)  # [M]
-    n_cells = torch.where(outside_x, 0, ix_hi - ix_lo + 1)  # [M]
-    q_box = torch.repeat_interleave(torch.arange(num_boxes, device=device), n_cells)  # [Q] box per query
+
+def _box_queries(g: _PairGrid, s: _SortedPoints) -> tuple[Tensor, Tensor, Tensor]:
+    """Phase 2b, sorted-key search: one query per (box, overlapped x-cell), its candidates a run of the sort.
+
+    Each query searches the y-extent of the box's rotated rectangle within its x-cell's slab. Returns
+    (q_box [Q] box of each query, start [Q] first sorted position, count [Q] candidates).
+    """
+    device = g.pts.device
+    bx, x0, cell = g.bx, g.x0, g.cell
+    outside_x = (bx[:, 0] + g.hx < x0) | (bx[:, 0] - g.hx - x0 >= g.x_cells * cell)  # [M]
+    n_cells = torch.where(outside_x, 0, g.ix_hi - g.ix_lo + 1)  # [M]
+    q_box = torch.repeat_interleave(torch.arange(bx.shape[0], device=device), n_cells)  # [Q] box per query
     q_first = torch.cumsum(n_cells, 0) - n_cells  # [M]
     q_cell = (
-        ix_lo.index_select(0, q_box)
+        g.ix_lo.index_select(0, q_box)
         + torch.arange(q_box.shape[0], device=device)
         - q_first.index_select(0, q_box)
     )  # [Q]
-    q_row = box_batch.index_select(0, q_box) * x_cells + q_cell  # [Q]
+    q_row = g.box_batch.index_select(0, q_box) * g.x_cells + q_cell  # [Q]
     slab_x = x0 + q_cell.to(torch.float64) * cell  # [Q] left edge of the query's x-cell
     q_lo, q_hi = _slab_y_range(
         box_corners_bev(bx).index_select(0, q_box), slab_x - 1e-6, slab_x + cell + 1e-6
     )  # [Q] (lo > hi where the slab misses the rectangle: no candidates)
-
-    def quanta(
-        y: Tensor,
-    ) -> Tensor:  # [Q] float64 -> the quantum holding y, clamped to the row (inf included)
-        return torch.floor(((y - y0) / quantum).clamp(0.0, y_quanta - 1.0)).to(torch.int64)
-
-    lo_key = (q_row * y_quanta + quanta(q_lo - 1e-6)).to(key_dtype)
-    hi_key = (q_row * y_quanta + quanta(q_hi + 1e-6)).to(key_dtype)
-    start = torch.searchsorted(sorted_key, lo_key, side="left")  # [Q]
-    stop = torch.searchsorted(sorted_key, hi_key, side="right")  # [Q]
+    lo_key = (q_row * s.y_quanta + _y_quantum(g, s, q_lo - 1e-6)).to(s.key_dtype)
+    hi_key = (q_row * s.y_quanta + _y_quantum(g, s, q_hi + 1e-6)).to(s.key_dtype)
+    start = torch.searchsorted(s.sorted_key, lo_key, side="left")  # [Q]
+    stop = torch.searchsorted(s.sorted_key, hi_key, side="right")  # [Q]
     count = (stop - start).clamp_(min=0)  # [Q]
+    return q_box, start, count
 
+
+def _y_quantum(g: _PairGrid, s: _SortedPoints, y: Tensor) -> Tensor:
+    """[Q] float64 -> the quantum holding y, clamped to the row (inf included)."""
+    return torch.floor(((y - g.y0) / s.quantum).clamp(0.0, s.y_quanta - 1.0)).to(torch.int64)
+
+
+@dataclass(frozen=True)
+class _Candidates:
+    """The (query, sorted position) candidate runs of phase 2, ready for the exact test.
+
+    ``table`` [M, 8] holds each box's test parameters (centre, cos, sin, half size), gathered once per
+    candidate; ``sorted_hash`` [N'] the spread_order hash of each sorted point (only with a per-box cap).
+    """
+
+    g: _PairGrid
+    s: _SortedPoints
+    q_box: Tensor
+    start: Tensor
+    count: Tensor
+    table: Tensor
+    sorted_hash: Tensor | None
+
+
+def _candidates(g: _PairGrid, s: _SortedPoints, capped: bool) -> _Candidates:
+    q_box, start, count = _box_queries(g, s)
     # each box's test parameters in one table, gathered once per candidate: centre (3), cos, sin, half size (3)
-    table = torch.cat([bx[:, :3], cos_b[:, None], sin_b[:, None], half], dim=1)  # [M, 8]
-    cap = None if max_points_per_box is None else int(max_points_per_box)
+    table = torch.cat([g.bx[:, :3], g.cos_b[:, None], g.sin_b[:, None], g.half], dim=1)  # [M, 8]
     sorted_hash = None
-    if cap is not None:
+    if capped:
         # a box keeps the cap points of smallest hash (of the index within the point's own sample, so a frame
         # keeps the same points in any batch); hashed once per point, in sorted order
-        first = first_index_per_sample(point_batch)
-        sorted_hash = spread_order(order - first.index_select(0, point_batch.index_select(0, order)))  # [N']
+        first = first_index_per_sample(g.point_batch)
+        sorted_hash = spread_order(s.order - first.index_select(0, g.point_batch.index_select(0, s.order)))
+    return _Candidates(g, s, q_box, start, count, table, sorted_hash)
 
-    def members(counts: Tensor, bound: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
-        """The inside pairs among the candidates of counts [Q] (and, with bound [M], of hash < bound)."""
-        point_parts: list[Tensor] = []
-        box_parts: list[Tensor] = []
-        hash_parts: list[Tensor] = []
-        for local_q, cand_pos in expand_ranges(start, counts, PAIR_CHUNK):
-            cand_box = q_box.index_select(0, local_q)  # [P]
-            hashed = None
-            if sorted_hash is not None:
-                hashed = sorted_hash.index_select(0, cand_pos)  # [P]
-                if bound is not None:
-                    sel = torch.nonzero(hashed < bound.index_select(0, cand_box)).flatten()
-                    cand_pos, cand_box, hashed = cand_pos[sel], cand_box[sel], hashed[sel]
-            cand_point = order.index_select(0, cand_pos)  # [P]
-            # the test of _inside, with each box's cos/sin/half size computed once per box; a candidate shares
-            # its box's sample by construction (the sorted key's row holds the batch)
-            par = table.index_select(0, cand_box)  # [P, 8]
-            keep = _inside_offsets(
-                pts.index_select(0, cand_point) - par[:, :3], par[:, 3], par[:, 4], par[:, 5:]
-            )
-            point_parts.append(cand_point[keep])
-            box_parts.append(cand_box[keep])
-            if hashed is not None:
-                hash_parts.append(hashed[keep])
-        if not point_parts:
-            return empty, empty.clone(), (empty.clone() if sorted_hash is not None else None)
-        hashes = torch.cat(hash_parts) if hash_parts else None
-        return torch.cat(point_parts), torch.cat(box_parts), hashes
 
+def _inside_pairs(
+    c: _Candidates, counts: Tensor, bound: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """The exact test: the inside (point, box, hash) among the first counts [Q] candidates of each query.
+
+    With bound [M], only candidates whose hash is below their box's bound are tested. The hashes are
+    returned when the candidates carry them (a per-box cap), else None.
+    """
+    empty = torch.zeros(0, dtype=torch.int64, device=c.g.pts.device)
+    point_parts: list[Tensor] = []
+    box_parts: list[Tensor] = []
+    hash_parts: list[Tensor] = []
+    for local_q, cand_pos in expand_ranges(c.start, counts, PAIR_CHUNK):
+        cand_box = c.q_box.index_select(0, local_q)  # [P]
+        hashed = None
+        if c.sorted_hash is not None:
+            hashed = c.sorted_hash.index_select(0, cand_pos)  # [P]
+            if bound is not None:
+                sel = torch.nonzero(hashed < bound.index_select(0, cand_box)).flatten()
+                cand_pos, cand_box, hashed = cand_pos[sel], cand_box[sel], hashed[sel]
+        cand_point = c.s.order.index_select(0, cand_pos)  # [P]
+        # the test of _inside, with each box's cos/sin/half size computed once per box; a candidate shares
+        # its box's sample by construction (the sorted key's row holds the batch)
+        par = c.table.index_select(0, cand_box)  # [P, 8]
+        keep = _inside_offsets(
+            c.g.pts.index_select(0, cand_point) - par[:, :3], par[:, 3], par[:, 4], par[:, 5:]
+        )
+        point_parts.append(cand_point[keep])
+        box_parts.append(cand_box[keep])
+        if hashed is not None:
+            hash_parts.append(hashed[keep])
+    if not point_parts:
+        return empty, empty.clone(), (empty.clone() if c.sorted_hash is not None else None)
+    hashes = torch.cat(hash_parts) if hash_parts else None
+    return torch.cat(point_parts), torch.cat(box_parts), hashes
+
+
+def _capped_pairs(c: _Candidates, cap: int) -> tuple[Tensor, Tensor]:
+    """Phase 3, capped selection: each box's inside pairs of the cap smallest hashes (unsorted).
+
+    Only the cap smallest hashes of each box's inside points matter. Test first just the candidates whose
+    hash is below a per-box bound that about CAP_PREFILTER * cap of them pass: a box with at least cap
+    inside points among those has its cap smallest among them (every inside point under the bound was
+    tested), and any other box whose candidates the bound thinned is tested again in full.
+    """
+    num_boxes = c.g.bx.shape[0]
+    device = c.g.pts.device
+    box_cand = torch.zeros(num_boxes, dtype=torch.int64, device=device).index_add_(0, c.q_box, c.count)  # [M]
+    bound = (
+        ((CAP_PREFILTER * cap) * float(1 << 32) / box_cand.clamp(min=1).to(torch.float64))
+        .clamp(max=2.0**32)
+        .ceil()
+        .to(torch.int64)
+    )  # [M] hashes are < 2^32: a bound of 2^32 passes every candidate
+    point_idx, box_idx, hashed = _inside_pairs(c, c.count, bound)
+    assert hashed is not None
+    thinned = bound < (1 << 32)  # [M]
+    short = thinned & (torch.bincount(box_idx, minlength=num_boxes) < cap)  # [M]
+    if bool(short.any()):
+        redo = short.index_select(0, c.q_box)  # [Q]
+        p2, b2, h2 = _inside_pairs(c, torch.where(redo, c.count, 0), None)
+        assert h2 is not None
+        stay = ~short.index_select(0, box_idx)
+        point_idx = torch.cat([point_idx[stay], p2])
+        box_idx = torch.cat([box_idx[stay], b2])
+        hashed = torch.cat([hashed[stay], h2])
+    per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
+    if point_idx.shape[0] > 0 and int(per_box.max()) > cap:
+        point_idx, box_idx = _keep_lowest_ranks(point_idx, box_idx, hashed, per_box, cap)
+    return point_idx, box_idx
+
+
+def _keep_lowest_ranks(
+    point_idx: Tensor, box_idx: Tensor, hashed: Tensor, per_box: Tensor, cap: int
+) -> tuple[Tensor, Tensor]:
+    """The pairs of the cap smallest hashes of each box, from pairs [P] of which per_box [M] fall in each box.
+
+    Ranks within each box by the hash and keeps the lowest ranks, before the (box, point) sort, so that sort
+    only sees the kept pairs. First drops the pairs above a per-box bound that about 2 * cap of its hashes
+    pass; a box with fewer than cap survivors keeps all its pairs, so the cap smallest always survive and the
+    result is the same as ranking every pair.
+    """
+    num_boxes = per_box.shape[0]
+    bound = ((2 * cap) * float(1 << 32) / per_box.clamp(min=1).to(torch.float64)).clamp(max=2.0**32)
+    keep = hashed.to(torch.float64) < bound.index_select(0, box_idx)  # [P]
+    few = torch.bincount(box_idx[keep], minlength=num_boxes) < cap  # [M]
+    keep |= few.index_select(0, box_idx)
+    point_idx, box_idx, hashed = point_idx[keep], box_idx[keep], hashed[keep]
+    per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
+    rank_order = torch.argsort(box_idx * (1 << 32) + hashed)  # keys are unique per pair
+    box_start = torch.cumsum(per_box, 0) - per_box  # [M]
+    rank = torch.empty_like(rank_order)
+    rank[rank_order] = torch.arange(rank_order.shape[0], device=box_idx.device) - box_start.index_select(
+        0, box_idx.index_select(0, rank_order)
+    )
+    keep = rank < cap
+    return point_idx[keep], box_idx[keep]
+
+
+def points_in_boxes_pairs(
+    points: Tensor,
+    point_batch: Tensor,
+    boxes: Tensor,
+    box_batch: Tensor,
+    max_points_per_box: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Sparse membership: every (point, box) pair with the point inside the box and the same batch index.
+
+    points: [N, 3+] metres; point_batch: [N] int64; boxes: [M, 7]; box_batch: [M] int64.
+    Returns (point_idx [P] int64, box_idx [P] int64) sorted by box, then point. With max_points_per_box,
+    each box keeps that many of its points chosen by a fixed hash of the point's index within its sample
+    (`spread_order`):
+    deterministic, and spread over the whole box, where the first points by index would be one scan-line
+    segment (LiDAR clouds are stored in beam/azimuth order). Never allocates N x M: points are
+    sorted by (batch, x-cell, y) and each box searches the y-interval of its axis-aligned bounding rectangle in
+    the x-cells it overlaps. Host syncs: candidate counts (for chunking).
+
+    Phases: ``_near_points`` (occupancy grid), ``_sort_points`` and ``_box_queries`` (sorted-key search),
+    ``_inside_pairs`` (the exact test) and, with a cap, ``_capped_pairs`` (capped selection).
+    """
+    device = points.device
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    num_points, num_boxes = points.shape[0], boxes.shape[0]
+    if num_points == 0 or num_boxes == 0:
+        return empty, empty.clone()
+    g = _pair_grid(points, point_batch, boxes, box_batch)
+    near = _near_points(g)
+    if near.shape[0] == 0:
+        return empty, empty.clone()
+    cap = None if max_points_per_box is None else int(max_points_per_box)
+    c = _candidates(g, _sort_points(g, near), capped=cap is not None)
     if cap is None:
-        point_idx, box_idx, _ = members(count, None)
+        point_idx, box_idx, _ = _inside_pairs(c, c.count, None)
     else:
-        # Only the cap smallest hashes of each box's inside points matter. Test first just the candidates whose
-        # hash is below a per-box bound that about CAP_PREFILTER * cap of them pass: a box with at least cap
-        # inside points among those has its cap smallest among them (every inside point under the bound was
-        # tested), and any other box whose candidates the bound thinned is tested again in full.
-        box_cand = torch.zeros(num_boxes, dtype=torch.int64, device=device).index_add_(0, q_box, count)  # [M]
-        bound = (
-            ((CAP_PREFILTER * cap) * float(1 << 32) / box_cand.clamp(min=1).to(torch.float64))
-            .clamp(max=2.0**32)
-            .ceil()
-            .to(torch.int64)
-        )  # [M] hashes are < 2^32: a bound of 2^32 passes every candidate
-        point_idx, box_idx, hashed = members(count, bound)
-        assert hashed is not None
-        thinned = bound < (1 << 32)  # [M]
-        short = thinned & (torch.bincount(box_idx, minlength=num_boxes) < cap)  # [M]
-        if bool(short.any()):
-            redo = short.index_select(0, q_box)  # [Q]
-            p2, b2, h2 = members(torch.where(redo, count, 0), None)
-            assert h2 is not None
-            stay = ~short.index_select(0, box_idx)
-            point_idx = torch.cat([point_idx[stay], p2])
-            box_idx = torch.cat([box_idx[stay], b2])
-            hashed = torch.cat([hashed[stay], h2])
-        per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
-        if point_idx.shape[0] > 0 and int(per_box.max()) > cap:
-            # rank within each box by the hash and keep the lowest ranks, before the (box, point) sort, so that
-            # sort only sees the kept pairs. First drop the pairs above a per-box bound that about 2 * cap of its
-            # hashes pass; a box with fewer than cap survivors keeps all its pairs, so the cap smallest always
-            # survive and the result is the same as ranking every pair.
-            bound = ((2 * cap) * float(1 << 32) / per_box.clamp(min=1).to(torch.float64)).clamp(max=2.0**32)
-            keep = hashed.to(torch.float64) < bound.index_select(0, box_idx)  # [P]
-            few = torch.bincount(box_idx[keep], minlength=num_boxes) < cap  # [M]
-            keep |= few.index_select(0, box_idx)
-            point_idx, box_idx, hashed = point_idx[keep], box_idx[keep], hashed[keep]
-            per_box = torch.bincount(box_idx, minlength=num_boxes)  # [M]
-            rank_order = torch.argsort(box_idx * (1 << 32) + hashed)  # keys are unique per pair
-            box_start = torch.cumsum(per_box, 0) - per_box  # [M]
-            rank = torch.empty_like(rank_order)
-            rank[rank_order] = torch.arange(rank_order.shape[0], device=device) - box_start.index_select(
-                0, box_idx.index_select(0, rank_order)
-            )
-            keep = rank < cap
-            point_idx, box_idx = point_idx[keep], box_idx[keep]
+        point_idx, box_idx = _capped_pairs(c, cap)
     if point_idx.shape[0] == 0:
         return empty, empty.clone()
     perm = torch.argsort(box_idx * num_points + point_idx)
