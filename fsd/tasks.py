@@ -1,20 +1,38 @@
-"""Library functions behind the `fsd` CLI: train, eval, detect."""
+"""Library functions behind the `fsd` CLI: train, eval, detect.
+
+The modules that import torch (fsd.train, fsd.detector, fsd.evaluate, fsd.model, fsd.ops.hardware) are
+imported inside the functions that use them: `fsd sample` and ``read_input`` (`fsd-service publish`) stay
+torch-free.
+"""
 
 from __future__ import annotations
 
+import glob
 import json
 import math
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
+
+import numpy as np
+
+from fsd import viz
+from fsd.config import PRESETS, Precision, config_from_dict
+from fsd.data.calibrate import calibrate_frame
+from fsd.data.readers import infer_format, load_split, read_frame
+from fsd.data.sources import MixedTrainSource, SimTrainSource, eval_frames
+from fsd.errors import UserError
+from fsd.sim import SimConfig
+from fsd.sim.config import SensorStyle
+from fsd.sim.simulate import simulate
+from fsd.structures import CLASS_NAMES, score_thresholds
 
 
 def run_train(args):
     """`fsd train`: train a preset on simulated data; returns the final checkpoint path."""
-    from fsd.config import PRESETS
-    from fsd.data.sources import SimTrainSource
-    from fsd.train import TrainConfig, train
+    from fsd.train import TrainConfig, train  # torch
 
     real_spec = None
     if args.data != "sim":
@@ -34,8 +52,7 @@ def run_train(args):
     if getattr(args, "init_modules", None) and not getattr(args, "init", None):
         raise SystemExit("--init-modules needs --init (the checkpoint to take those weights from)")
     if getattr(args, "init", None):
-        from fsd.config import config_from_dict
-        from fsd.detector import read_checkpoint
+        from fsd.detector import read_checkpoint  # torch
 
         init = read_checkpoint(args.init)
         if "dense" in init:
@@ -44,7 +61,7 @@ def run_train(args):
         step_offset = int(init.get("total_steps", init.get("step", 0)))
     factory = None
     if args.variant == "dense":
-        from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
+        from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range  # torch
 
         cfg = with_range(cfg, args.dense_range)
         dense_cfg = DENSE_PRESETS[args.preset if args.preset in DENSE_PRESETS else "cpu"]
@@ -60,8 +77,6 @@ def run_train(args):
     tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
-    from fsd.sim import SimConfig
-
     sim_name = getattr(args, "sim", "training") or "training"
     if sim_name not in ("training", "native"):
         raise SystemExit(f"--sim {sim_name!r}: expected training or native")
@@ -104,9 +119,6 @@ def run_train(args):
         trans_xy=trans_xy,
     )
     if real_spec:
-        from fsd.data.readers import load_split
-        from fsd.data.sources import MixedTrainSource
-
         try:
             real = load_split(real_spec)
         except (FileNotFoundError, ValueError) as exc:
@@ -154,10 +166,7 @@ def predict_frames(detector, frames, batch_size: int = 4):
 
 def set_precision(model, precision: str) -> None:
     """Override a loaded FSD model's inference precision (fp32, bf16, auto); the dense model has none."""
-    from typing import cast
-
-    from fsd.config import Precision
-    from fsd.model.fsd import FSD
+    from fsd.model.fsd import FSD  # torch
 
     if isinstance(model, FSD):
         if precision not in ("fp32", "bf16", "auto"):
@@ -184,9 +193,13 @@ def run_eval(
     centre-distance AP per class group and false positives per frame at score_thresh (default: the
     checkpoint's reporting threshold, TestConfig.report_thresh), with the stability block unless
     stability is False."""
-    from fsd.data.sources import eval_frames
-    from fsd.detector import load_detector
-    from fsd.evaluate import evaluate, format_table
+    import torch
+
+    from fsd.detector import load_detector  # torch, as every import here
+    from fsd.evaluate import evaluate, evaluate_real, format_real_table, format_table
+    from fsd.evaluate import stability as stability_block
+    from fsd.model.fsd import FSD, resolved_precision
+    from fsd.ops.hardware import machine_info
 
     overrides: dict[str, Any] = {"variant": variant} if variant else {}
     detector = load_detector(checkpoint, device, **overrides)
@@ -199,9 +212,6 @@ def run_eval(
     result = evaluate(preds, test_frames, detector.class_names)
     table = format_table(result)
     if not data.startswith("sim"):
-        from fsd.evaluate import evaluate_real, format_real_table
-        from fsd.evaluate import stability as stability_block
-
         thresh = report_thresh(detector) if score_thresh is None else score_thresh
         real = evaluate_real(preds, test_frames, detector.class_names, thresh)
         if stability:
@@ -211,11 +221,6 @@ def run_eval(
     result["checkpoint"] = checkpoint
     result["data"] = data
     result["variant"] = detector.cfg.variant
-    import torch
-
-    from fsd.model.fsd import FSD, resolved_precision
-    from fsd.ops.hardware import machine_info
-
     if isinstance(detector.model, FSD):  # as run on this device: "bf16" or "fp32"
         result["precision"] = resolved_precision(detector.cfg.test.precision, torch.device(device))
     result["machine"] = machine_info(result.get("precision", "fp32"))
@@ -254,8 +259,6 @@ def expand_inputs(specs: str | list[str]) -> tuple[list[Path], bool]:
     a folder or a glob, even one that matched a single file: the output shape depends on the command
     line, not on what it matched. A folder or glob that matches nothing is an error naming it.
     """
-    import glob
-
     specs = [specs] if isinstance(specs, str) else list(specs)
     files: list[Path] = []
     for spec in specs:
@@ -304,11 +307,7 @@ def detect_files(args, emit) -> int:
     ``fsd.structures.score_thresholds``) apply to the final detections. ``args.extent`` (metres, or
     None to fit the cloud) is the half-width of the PNG's view.
     """
-    import sys
-
-    from fsd.detector import load_detector
-    from fsd.errors import UserError
-    from fsd.structures import score_thresholds
+    from fsd.detector import load_detector  # torch
 
     files, many = expand_inputs(args.input)
     try:
@@ -354,11 +353,6 @@ def detect_files(args, emit) -> int:
 
 def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -> tuple[dict, str]:
     """One file through the detector: its JSON document and its table text."""
-    import sys
-
-    from fsd.data.calibrate import calibrate_frame
-    from fsd.data.readers import infer_format
-
     frame = read_input(path, args.format)
     fmt = args.format or infer_format(path)
     mount = None
@@ -368,11 +362,9 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
             print(f"warning: {path}: {mount.summary()} (--no-calibrate to skip)", file=sys.stderr)
     det = detector.predict([frame.points])[0].above(thresholds)
     if png_path is not None:
-        from fsd.viz import render_bev
-
         gt = frame.boxes if len(frame.boxes) else None
         note = getattr(args, "score_note", None)  # in the PNG without its "(--score-thresh ...)" hint
-        render_bev(png_path, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt,
+        viz.render_bev(png_path, frame.points, det.boxes, det.labels, det.scores, gt_boxes=gt,
                    class_names=det.class_names, extent_m=getattr(args, "extent", None), title=path.name,
                    subtitle=note.split(" (")[0] if note else None)  # fmt: skip
     in_file = det.transformed(frame.sensor_from_canonical)
@@ -403,9 +395,6 @@ def _detect_one(args, detector, path: Path, thresholds, png_path: Path | None) -
 def read_input(path: str | Path, fmt: str | None = None):
     """A point file the user named, as a Frame (fsd.data.readers.read_frame); a file that is missing, of
     an unknown format or unreadable is a UserError naming it (the CLIs print one line)."""
-    from fsd.data.readers import read_frame
-    from fsd.errors import UserError
-
     try:
         return read_frame(path, fmt)
     except FileNotFoundError as exc:
@@ -424,7 +413,6 @@ def run_detect(args) -> str:
 
 def mount_json(mount) -> dict:
     """A MountEstimate as JSON-ready values: degrees for angles, the applied transform row-major."""
-    import math
 
     def num(v: float, nd: int):
         return None if not math.isfinite(v) else round(float(v), nd)
@@ -447,16 +435,6 @@ def write_sample(out: str | Path, seed: int = 0, sensor: str = "hdl64") -> str:
     """`fsd sample`: one simulated scan (SimConfig.training() scene at native resolution, the given sensor style) as a
     float32 [N, 4] .bin in the sensor frame (z measured from the sensor, as a driver records it). Returns a
     summary of what was written and where its labelled objects are."""
-    from typing import cast
-
-    import numpy as np
-
-    from fsd.errors import UserError
-    from fsd.sim import SimConfig
-    from fsd.sim.config import SensorStyle
-    from fsd.sim.simulate import simulate
-    from fsd.structures import CLASS_NAMES
-
     path = Path(out)
     if path.suffix != ".bin":
         raise UserError(f"--out {out}: the sample is written as a raw .bin (x, y, z, intensity float32)")
