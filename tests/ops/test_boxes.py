@@ -385,3 +385,58 @@ def test_pairs_fall_back_to_int64_keys(monkeypatch):
     p7, b7 = points_in_boxes_pairs(points, pb, boxes, bb, max_points_per_box=7)
     wp, wb = _capped_oracle(ep, eb, 7, pb)
     assert torch.equal(p7, wp) and torch.equal(b7, wb)
+
+
+# ---------------------------------------------------------------------------------------------------
+# points_in_boxes_pairs, phase by phase
+
+
+def _phase_scene(seed: int = 0, n: int = 4000, m: int = 12):
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(n, 4, generator=g) * 2 - 1) * torch.tensor([40.0, 40.0, 3.0, 1.0])
+    pb = torch.randint(0, 2, (n,), generator=g).sort().values
+    centre = (torch.rand(m, 3, generator=g) * 2 - 1) * torch.tensor([35.0, 35.0, 1.0])
+    size = torch.rand(m, 3, generator=g) * torch.tensor([8.0, 4.0, 3.0]) + 1.0
+    yaw = torch.rand(m, 1, generator=g) * 6.3 - 3.15
+    boxes = torch.cat([centre, size, yaw], 1)
+    bb = torch.randint(0, 2, (m,), generator=g)
+    inside = points_in_boxes_mask(pts, boxes) & (pb[:, None] == bb[None, :])  # [N, M] the brute-force truth
+    return pts, pb, boxes, bb, inside
+
+
+def test_pairs_phase_1_near_points_hold_every_inside_point() -> None:
+    pts, pb, boxes, bb, inside = _phase_scene()
+    near = set(box_ops._near_points(box_ops._pair_grid(pts, pb, boxes, bb)).tolist())
+    assert set(torch.nonzero(inside.any(1)).flatten().tolist()) <= near
+    assert len(near) < pts.shape[0]  # the occupancy grid skips points far from every box
+
+
+def test_pairs_phase_2_queries_cover_every_inside_pair() -> None:
+    pts, pb, boxes, bb, inside = _phase_scene(1)
+    grid = box_ops._pair_grid(pts, pb, boxes, bb)
+    s = box_ops._sort_points(grid, box_ops._near_points(grid))
+    assert bool((s.sorted_key[1:] >= s.sorted_key[:-1]).all())
+    q_box, start, count = box_ops._box_queries(grid, s)
+    candidates = {
+        (int(s.order[p]), int(b))
+        for b, st, c in zip(q_box, start, count, strict=True)
+        for p in range(st, st + c)
+    }
+    truth = {(int(p), int(b)) for p, b in torch.nonzero(inside).tolist()}
+    assert truth <= candidates  # a superset: the exact test decides
+    c = box_ops._candidates(grid, s, capped=False)
+    p, b, h = box_ops._inside_pairs(c, c.count, None)
+    assert h is None and set(zip(p.tolist(), b.tolist(), strict=True)) == truth
+
+
+@pytest.mark.parametrize("cap", [1, 7, 40])
+def test_pairs_phase_3_capped_selection_keeps_the_smallest_hashes(cap: int) -> None:
+    pts, pb, boxes, bb, inside = _phase_scene(2, n=20_000)
+    grid = box_ops._pair_grid(pts, pb, boxes, bb)
+    c = box_ops._candidates(grid, box_ops._sort_points(grid, box_ops._near_points(grid)), capped=True)
+    p, b = box_ops._capped_pairs(c, cap)
+    first = torch.searchsorted(pb, pb, side="left")  # index of each point within its own sample
+    for box in range(boxes.shape[0]):
+        members = torch.nonzero(inside[:, box]).flatten()
+        want = members[torch.argsort(box_ops.spread_order(members - first[members]))][:cap]
+        assert sorted(p[b == box].tolist()) == sorted(want.tolist())
