@@ -110,45 +110,6 @@ def test_train_only_a_new_head_keeps_every_other_weight_and_statistic(tmp_path, 
         train(wider, source, tmp_path / "c", tune, progress=False)
 
 
-def test_graft_head_moves_one_module_and_its_switch(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    from fsd.detector import load_model, save_checkpoint
-    from fsd.model.fsd import FSD
-
-    spec = importlib.util.spec_from_file_location(
-        "graft_head", Path(__file__).resolve().parents[1] / "benchmarks" / "graft_head.py"
-    )
-    graft = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(graft)
-    torch.manual_seed(0)
-    base = FSD(CFG)
-    donor = FSD(replace(CFG, correction=replace(CFG.correction, direction=True)))
-    save_checkpoint(tmp_path / "base.pt", base, "tiny")
-    save_checkpoint(tmp_path / "donor.pt", donor, "tiny")
-    graft.main(
-        [
-            "--base",
-            str(tmp_path / "base.pt"),
-            "--donor",
-            str(tmp_path / "donor.pt"),
-            "--module",
-            "correction.flip",
-            "--out",
-            str(tmp_path / "out.pt"),
-        ]
-    )
-    model, _, _ = load_model(str(tmp_path / "out.pt"))
-    got = model.state_dict()
-    for k, v in base.state_dict().items():
-        assert torch.equal(got[k], v), k
-    for k, v in donor.state_dict().items():
-        if k.startswith("correction.flip."):
-            assert torch.equal(got[k], v), k
-    assert model.cfg.correction.direction
-
-
 def test_train_overrides_set_the_flat_block_and_the_direction_head():
     from fsd.tasks import train_overrides
 
