@@ -11,7 +11,7 @@ PIP_TORCH_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-isa test-slow lint format clean
+.PHONY: venv demo test test-isa test-slow lint format bench acceptance soak clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -53,6 +53,28 @@ test-isa: $(STAMP)
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow $(PYTEST_ARGS)
+
+# The quick product benchmarks on the shipped weights, a few minutes (docs/BENCHMARKS.md): detector latency on the
+# AV2 sweep, a batch of 4 against 4 calls, FSD against dense across ranges. Results go to $(BENCH_OUT), not docs/.
+BENCH_OUT ?= runs/bench
+bench: $(STAMP)
+	mkdir -p $(BENCH_OUT)
+	$(BIN)/fsd bench latency --checkpoint fsd/weights/cpu.pt --runs 10 --json $(BENCH_OUT)/latency_cpu.json
+	$(BIN)/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json $(BENCH_OUT)/batch_cpu.json
+	$(BIN)/fsd bench range --fsd fsd/weights/cpu.pt --json $(BENCH_OUT)/range.json --png $(BENCH_OUT)/range_scaling.png
+
+# The service acceptance suites of issue 13 (docs/BENCHMARKS.md, "Running them"), each against a real worker process
+# at one torch thread, with the settings documented there; fuzz, overload and soak exit non-zero on a failed check.
+# `make acceptance`: R1 fuzz, R2 overload (4 and 6 sensors), the service benchmark, about 8 minutes.
+# `make soak`: those, then the 30-minute R4 soak (its RSS plot to runs/, not over docs/soak_rss.png).
+SUITE_ENV := OMP_NUM_THREADS=1
+acceptance: $(STAMP)
+	$(SUITE_ENV) $(BIN)/python benchmarks/fuzz_service.py
+	$(SUITE_ENV) $(BIN)/python benchmarks/overload_service.py --sensors 4,6 --duration 60
+	$(SUITE_ENV) $(BIN)/python benchmarks/bench_service.py --checkpoint fsd/weights/cpu.pt --overhead-frames 30 \
+	  --duration 10
+soak: acceptance
+	$(SUITE_ENV) $(BIN)/python benchmarks/soak_service.py --png runs/soak_rss.png
 
 clean:
 	rm -rf $(VENV) build *.egg-info
