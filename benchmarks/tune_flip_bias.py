@@ -1,4 +1,4 @@
-"""Choose group correction's per-class flip bias (`TestConfig.flip_bias`) on the simulated VALIDATION split.
+"""Choose group correction's per-class flip bias (`InferenceConfig.flip_bias`) on the simulated VALIDATION split.
 
     .venv/bin/python benchmarks/tune_flip_bias.py --checkpoint fsd/weights/cpu.pt --frames 40 \
         --write fsd/weights/cpu.pt --json docs/metrics/fsd_flip_bias.json

@@ -7,7 +7,7 @@ Each candidate overrides the grouping (foreground thresholds, the per-voxel fore
 and is scored with fsd.evaluate.evaluate_real (centre AP per class group, false positives per frame at each
 --report score) and its stability block, plus the mean model time per frame. One row per candidate. With
 --write, the checkpoint is saved with the --pick candidate's settings and --report-thresh as its reporting
-threshold (TestConfig.report_thresh); the weights are untouched. Choose on validation only.
+threshold (InferenceConfig.report_thresh); the weights are untouched. Choose on validation only.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write", default=None, help="save the checkpoint with --pick's settings here")
     ap.add_argument("--pick", default=None, help="candidate written by --write")
     ap.add_argument(
-        "--report-thresh", type=float, default=None, help="TestConfig.report_thresh written by --write"
+        "--report-thresh", type=float, default=None, help="InferenceConfig.report_thresh written by --write"
     )
     args = ap.parse_args(argv)
     if args.threads:

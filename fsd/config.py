@@ -128,13 +128,13 @@ class CorrectionConfig:
     direction: bool = False
 
 
-#: Inference precision of the feature-only stages (TestConfig.precision).
+#: Inference precision of the feature-only stages (InferenceConfig.precision).
 Precision = Literal["fp32", "bf16", "auto"]
 
 
 @dataclass(frozen=True)
-class TestConfig:
-    """Decoding and NMS."""
+class InferenceConfig:
+    """Decoding and NMS: FSDConfig.test (formerly TestConfig)."""
 
     score_thresh: float = 0.1
     nms_iou: float = 0.25
@@ -154,8 +154,8 @@ class TestConfig:
 
 
 @dataclass(frozen=True)
-class LossWeights:
-    """Weights of L_sem, L_vote, L_reg, L_cls, L_res, L_iou (Sec. 3.5)."""
+class LossConfig:
+    """Weights of L_sem, L_vote, L_reg, L_cls, L_res, L_iou (Sec. 3.5): FSDConfig.loss (formerly LossWeights)."""
 
     sem: float = 1.0
     vote: float = 1.0
@@ -164,6 +164,12 @@ class LossWeights:
     res: float = 1.0
     iou: float = 1.0
     dir: float = 0.2  # direction loss of the full heading (when SIRConfig.direction)
+
+
+# The old names, kept importable (issue 28). Checkpoints store the config as a dict whose keys are FSDConfig's
+# field names ("test", "loss"), never these class names, so files written before the rename load unchanged.
+TestConfig = InferenceConfig  # deprecated alias: use InferenceConfig
+LossWeights = LossConfig  # deprecated alias: use LossConfig
 
 
 @dataclass(frozen=True)
@@ -179,8 +185,8 @@ class FSDConfig:
     grouping: GroupingConfig = field(default_factory=GroupingConfig)
     sir: SIRConfig = field(default_factory=SIRConfig)
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
-    test: TestConfig = field(default_factory=TestConfig)
-    loss: LossWeights = field(default_factory=LossWeights)
+    test: InferenceConfig = field(default_factory=InferenceConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
         """Per-class settings must have one entry per class (a sixth class would fail deep in grouping)."""
@@ -251,8 +257,8 @@ CPU = FSDConfig(
         gt_jitter_copies=2,
         jitter_scaled=True,
     ),
-    test=TestConfig(ego_radius=2.5, precision="auto"),
-    loss=LossWeights(sem=3.0, res=2.0),  # official AV2 softmax seg weight 3, stage-2 residual weight 2
+    test=InferenceConfig(ego_radius=2.5, precision="auto"),
+    loss=LossConfig(sem=3.0, res=2.0),  # official AV2 softmax seg weight 3, stage-2 residual weight 2
 )
 
 TINY = FSDConfig(
@@ -307,6 +313,6 @@ _SECTIONS = {
     "grouping": GroupingConfig,
     "sir": SIRConfig,
     "correction": CorrectionConfig,
-    "test": TestConfig,
-    "loss": LossWeights,
+    "test": InferenceConfig,
+    "loss": LossConfig,
 }

@@ -191,7 +191,7 @@ def run_eval(
 
     On real splits (any spec but sim:...) the result also has "real": fsd.evaluate.evaluate_real's
     centre-distance AP per class group and false positives per frame at score_thresh (default: the
-    checkpoint's reporting threshold, TestConfig.report_thresh), with the stability block unless
+    checkpoint's reporting threshold, InferenceConfig.report_thresh), with the stability block unless
     stability is False."""
     import torch
 
@@ -230,7 +230,7 @@ def run_eval(
 
 def report_thresh(detector) -> float:
     """The score a detection needs to be reported by default (fsd detect, the service, real-scan FPs):
-    the checkpoint's TestConfig.report_thresh; 0.3 for a model without one (the dense counterpart)."""
+    the checkpoint's InferenceConfig.report_thresh; 0.3 for a model without one (the dense counterpart)."""
     test = getattr(getattr(detector, "cfg", None), "test", None)
     return float(getattr(test, "report_thresh", DEFAULT_REPORT_THRESH))
 

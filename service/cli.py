@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         help="per-class minimum score of the published boxes: 0.3, one per class in class order "
         "(0.4,0.3,0.3,0.3,0.3) or class:value pairs (0.2,car:0.4) (default: the checkpoint's reporting "
-        "threshold, TestConfig.report_thresh)",
+        "threshold, InferenceConfig.report_thresh)",
     )
     run.add_argument("--membership-key", help="liveliness prefix of the dynamic pool (default fsd/workers)")
     ros = run.add_argument_group("ROS 2 over rmw_zenoh (README, ROS 2)")

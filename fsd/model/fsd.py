@@ -61,7 +61,7 @@ def native_bf16(device: torch.device) -> bool:
 
 
 def resolved_precision(precision: str, device: torch.device) -> str:
-    """What TestConfig.precision runs as on this device: "bf16" or "fp32" ("auto": bf16 where native)."""
+    """What InferenceConfig.precision runs as on this device: "bf16" or "fp32" ("auto": bf16 where native)."""
     if precision == "auto":
         return "bf16" if native_bf16(device) else "fp32"
     return precision

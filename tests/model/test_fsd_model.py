@@ -133,7 +133,7 @@ def test_empty_batch_member_leaves_the_others_unchanged(small_frames):
 
 
 def test_flip_bias_turns_only_the_headings_of_its_class(small_frames):
-    """TestConfig.flip_bias: a large bias for one class never reverses its boxes, a large negative one always does;
+    """InferenceConfig.flip_bias: a large bias for one class never reverses its boxes, a large negative one always does;
     boxes, scores, labels and the other classes' headings stay as they are."""
     import math
     from dataclasses import replace

@@ -31,6 +31,18 @@ def test_cpu_preset_recipe_survives_the_checkpoint_round_trip():
     assert CPU.head.seg_loss == "softmax" and CPU.sir.direction and CPU.correction.train_mode == "nms"
 
 
+def test_config_sections_keep_their_checkpoint_keys_and_old_names():
+    """InferenceConfig and LossConfig (issue 28): the old names TestConfig and LossWeights stay importable, and a
+    checkpoint's config dict keeps the field names "test" and "loss", so files written before load unchanged."""
+    from fsd.config import InferenceConfig, LossConfig, LossWeights, TestConfig
+
+    assert TestConfig is InferenceConfig and LossWeights is LossConfig
+    assert isinstance(CPU.test, InferenceConfig) and isinstance(CPU.loss, LossConfig)
+    d = config_to_dict(CPU)
+    assert d["test"]["report_thresh"] == CPU.test.report_thresh and d["loss"]["sem"] == CPU.loss.sem
+    assert config_from_dict(d).test == CPU.test
+
+
 def test_recipe_losses_and_gradients(small_frames):
     torch.manual_seed(0)
     model = FSD(RECIPE).train()
