@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--init",
-        help="fine-tune: start from this checkpoint's weights and architecture (new optimiser and LR schedule)",
+        help="fine-tune: start from this checkpoint's weights and architecture, FSD or the dense counterpart "
+        "(new optimiser and LR schedule; a dense checkpoint keeps its own grid and range)",
     )
     tr.add_argument(
         "--train-only",

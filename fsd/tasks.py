@@ -51,20 +51,31 @@ def run_train(args):
     step_offset = 0
     if getattr(args, "init_modules", None) and not getattr(args, "init", None):
         raise SystemExit("--init-modules needs --init (the checkpoint to take those weights from)")
+    init_dense = None  # the dense counterpart's own config, when --init is a dense checkpoint
     if getattr(args, "init", None):
         from fsd.detector import read_checkpoint  # torch
 
         init = read_checkpoint(args.init)
         if "dense" in init:
-            raise SystemExit("--init: fine-tuning the dense counterpart is not supported")
+            if args.variant not in (None, "dense"):
+                raise SystemExit(
+                    f"--init {args.init} is a dense checkpoint: --variant {args.variant} cannot start from it"
+                )
+            args.variant = "dense"
+            init_dense = init["dense"]
         cfg = config_from_dict(init["config"])  # the init checkpoint's architecture, not the preset's
         step_offset = int(init.get("total_steps", init.get("step", 0)))
     factory = None
     if args.variant == "dense":
-        from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range  # torch
+        from fsd.model.dense import DENSE_PRESETS, DenseConfig, DenseDetector, with_range  # torch
 
-        cfg = with_range(cfg, args.dense_range)
-        dense_cfg = DENSE_PRESETS[args.preset if args.preset in DENSE_PRESETS else "cpu"]
+        if init_dense is not None:  # its grid and range as trained
+            dense_cfg = DenseConfig(
+                **{k: tuple(v) if isinstance(v, list) else v for k, v in init_dense.items()}
+            )
+        else:
+            cfg = with_range(cfg, args.dense_range)
+            dense_cfg = DENSE_PRESETS[args.preset if args.preset in DENSE_PRESETS else "cpu"]
         factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
     elif args.variant:
         cfg = cfg.with_variant(args.variant)

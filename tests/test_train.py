@@ -205,3 +205,25 @@ def test_train_cli_refuses_a_bad_data_spec(tmp_path, capsys):
                  "--num-frames", "2", "--out", str(tmp_path)]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert err.startswith("fsd train: --data ") and "does not exist" in err and err.count("\n") == 1, err
+
+
+def test_dense_counterpart_fine_tunes_from_its_checkpoint_with_its_own_grid(tmp_path, one_thread):
+    """`fsd train --init DENSE.pt` continues the dense counterpart (its grid and range as trained, whatever
+    --dense-range says), so it can get the same real-mix recipe as FSD; an FSD variant cannot start from it."""
+    from fsd.cli import main
+
+    first, second = tmp_path / "a", tmp_path / "b"
+    common = ["--steps", "1", "--num-frames", "2", "--threads", "1"]
+    assert main(["train", "--preset", "tiny", "--variant", "dense", "--dense-range", "20", *common,
+                 "--out", str(first)]) == 0  # fmt: skip
+    assert (
+        main(["train", "--init", str(first / "model.pt"), *common, "--lr", "1e-4", "--out", str(second)]) == 0
+    )
+    a = torch.load(first / "model.pt", map_location="cpu", weights_only=False)
+    b = torch.load(second / "model.pt", map_location="cpu", weights_only=False)
+    assert "dense" in b and b["dense"] == a["dense"]
+    assert b["config"]["voxel"]["pc_range"] == a["config"]["voxel"]["pc_range"]
+    assert tuple(a["config"]["voxel"]["pc_range"])[3] == 20.0
+    assert b["total_steps"] == a["total_steps"] + 1
+    assert main(["train", "--init", str(first / "model.pt"), "--variant", "full", *common,
+                 "--out", str(tmp_path / "c")]) == 2  # fmt: skip
