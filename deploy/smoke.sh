@@ -52,17 +52,25 @@ fi
 [ -n "$COMPOSE" ] || fail "$ENGINE has no compose (install the compose plugin, docker-compose or podman-compose)"
 echo "smoke: using $ENGINE with '$COMPOSE'"
 DC="$COMPOSE -p $PROJECT -f deploy/docker-compose.yml"
+# Options that not every compose has (podman-compose 1.0.x, e.g. Debian 12's, lacks both): use them only if listed.
+supports() {  # supports SUBCOMMAND OPTION
+  $DC "$1" --help 2>&1 | grep -q -- "$2"
+}
+LOGS="$DC logs"
+supports logs --no-color && LOGS="$DC logs --no-color"
+DOWN="$DC down -v"
+supports down --remove-orphans && DOWN="$DOWN --remove-orphans"
 
 teardown() {
   if [ "${SMOKE_KEEP:-0}" = 1 ]; then
-    echo "smoke: leaving the stack up (SMOKE_KEEP=1); stop it with: $DC down -v"
+    echo "smoke: leaving the stack up (SMOKE_KEEP=1); stop it with: $DOWN"
   else
-    $DC down -v --remove-orphans >/dev/null 2>&1 || true
+    $DOWN >/dev/null 2>&1 || true
   fi
 }
 show_logs() {
   echo "---- last logs ----" >&2
-  $DC logs --tail 40 >&2 2>&1 || true
+  $LOGS --tail 40 >&2 2>&1 || true
 }
 on_exit() {
   local rc=$?
@@ -94,12 +102,12 @@ step health
 wait_for "the worker did not report ready" $DC exec -T fsd fsd-service health --this-host
 
 monitor_has_rows() {  # a detections row of the replay's sensor in the monitor's output (echo's live table)
-  $DC logs --no-color monitor 2>/dev/null | grep -Eq "(^|[|[:space:]])${DEPLOY_REPLAY_SENSOR:-front}[[:space:]]+[0-9]+[[:space:]]+[0-9]+[[:space:]]"
+  $LOGS monitor 2>/dev/null | grep -Eq "(^|[|[:space:]])${DEPLOY_REPLAY_SENSOR:-front}[[:space:]]+[0-9]+[[:space:]]+[0-9]+[[:space:]]"
 }
 
 step detections
 wait_for "no detections reached the monitor" monitor_has_rows
-$DC logs --no-color monitor 2>/dev/null | grep -E "(^|[|[:space:]])${DEPLOY_REPLAY_SENSOR:-front}[[:space:]]+[0-9]+" | tail -3
+$LOGS monitor 2>/dev/null | grep -E "(^|[|[:space:]])${DEPLOY_REPLAY_SENSOR:-front}[[:space:]]+[0-9]+" | tail -3
 
 step down
 STEP=done
