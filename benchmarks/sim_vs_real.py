@@ -85,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sim-frames", type=int, default=20)
     p.add_argument("--presets", default="training,native", help="comma list: training, native, benchmark")
+    p.add_argument(
+        "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"
+    )
     p.add_argument("--sets", default=",".join(SETS))
     p.add_argument("--checkpoint", default=None, help="also measure the foreground share with this model")
     p.add_argument("--json", default=None)
@@ -96,8 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     sources: list[tuple[str, list[Frame]]] = []
     for name in args.presets.split(","):
-        ds = SimDataset("val", args.sim_frames, presets[name])
-        sources.append((f"sim {name}", [ds[i] for i in range(len(ds))]))
+        cfg = presets[name] if args.sensor is None else presets[name].with_sensor(args.sensor)
+        ds = SimDataset("val", args.sim_frames, cfg)
+        label = f"sim {name}" + (f" ({args.sensor})" if args.sensor else "")
+        sources.append((label, [ds[i] for i in range(len(ds))]))
     sources += load_sets(args.sets.split(","))
     detector = None
     if args.checkpoint:
