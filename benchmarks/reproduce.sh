@@ -65,18 +65,20 @@ REPORT=${REPORT:-0.5}  # the reporting threshold read off tune_real's table: at 
 $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
 $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
 
-# 2d. The simulator at the sensors' native resolution (SimConfig.native: no ray cap, rays to 120 m, objects to 80 m,
-#     street clutter, the twin VLP-32C style) mixed with the AV1 training sweeps (30%), fine-tuned from 2c's weights;
-#     checkpoint and reporting threshold chosen on av1-val again (docs/TRAINING.md). The shipped run was stopped
-#     after its step-2500 checkpoint for time, so its choice was among steps 250-2500.
+# 2d. Evaluated, not shipped (docs/TRAINING.md): the simulator at the sensors' native resolution (SimConfig.native:
+#     no ray cap, rays to 120 m, objects to 80 m, street clutter, the twin VLP-32C style) mixed with the AV1 training
+#     sweeps (30%), fine-tuned from 2c's weights and chosen on av1-val; its best checkpoint (step 2500) stayed below
+#     the shipped weights' av1-val objective, so nothing is written to fsd/weights.
 cp fsd/weights/cpu.pt runs/cpu_v13.pt
 OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_v13.pt --sim native --data "sim+av1-train:$AV1" --real-share 0.3 \
   --trans-xy 3 --steps 3000 --lr 3e-4 --seed 41 --threads 1 --ckpt-every 250 --keep-checkpoints --out runs/cpu_v14_native
 $BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v14_native --data "av1-val:$AV1"
-CHOSEN=$($BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v14_native --data "av1-val:$AV1" --print-path)
-$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --only "shipped,local k8,local k8 thr<=0.5" \
-  --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
-$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
+$BIN/python benchmarks/real_frames.py --checkpoint runs/cpu_v14_native/step_002500.pt --score 0.5
+$BIN/fsd eval --checkpoint runs/cpu_v14_native/step_002500.pt --precision fp32 --data sim:test --frames 200
+# 2e. The dense counterpart on 2c's real mix (`--init` keeps its grid and range; docs/TRAINING.md).
+OMP_NUM_THREADS=1 $BIN/fsd train --init benchmarks/weights/dense_cpu.pt --data "sim+av1-train:$AV1" --real-share 0.4 \
+  --trans-xy 3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 --keep-checkpoints --out runs/dense_v13_real
+$BIN/python benchmarks/choose_checkpoint.py --run runs/dense_v13_real --data "av1-val:$AV1"
 
 # 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
 $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
