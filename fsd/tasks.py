@@ -51,22 +51,23 @@ def run_train(args):
     step_offset = 0
     if getattr(args, "init_modules", None) and not getattr(args, "init", None):
         raise SystemExit("--init-modules needs --init (the checkpoint to take those weights from)")
+    variant = args.variant
     init_dense = None  # the dense counterpart's own config, when --init is a dense checkpoint
     if getattr(args, "init", None):
         from fsd.detector import read_checkpoint  # torch
 
         init = read_checkpoint(args.init)
         if "dense" in init:
-            if args.variant not in (None, "dense"):
+            if variant not in (None, "dense"):
                 raise SystemExit(
-                    f"--init {args.init} is a dense checkpoint: --variant {args.variant} cannot start from it"
+                    f"--init {args.init} is a dense checkpoint: --variant {variant} cannot start from it"
                 )
-            args.variant = "dense"
+            variant = "dense"
             init_dense = init["dense"]
         cfg = config_from_dict(init["config"])  # the init checkpoint's architecture, not the preset's
         step_offset = int(init.get("total_steps", init.get("step", 0)))
     factory = None
-    if args.variant == "dense":
+    if variant == "dense":
         from fsd.model.dense import DENSE_PRESETS, DenseConfig, DenseDetector, with_range  # torch
 
         if init_dense is not None:  # its grid and range as trained
@@ -77,8 +78,8 @@ def run_train(args):
             cfg = with_range(cfg, args.dense_range)
             dense_cfg = DENSE_PRESETS[args.preset if args.preset in DENSE_PRESETS else "cpu"]
         factory = lambda c: DenseDetector(c, dense_cfg)  # noqa: E731
-    elif args.variant:
-        cfg = cfg.with_variant(args.variant)
+    elif variant:
+        cfg = cfg.with_variant(variant)
     cfg = train_overrides(
         cfg,
         getattr(args, "stage2_direction", False),
@@ -113,7 +114,7 @@ def run_train(args):
         keep_checkpoints=getattr(args, "keep_checkpoints", False),
         extra={
             "preset": args.preset,
-            "variant": args.variant or cfg.variant,
+            "variant": variant or cfg.variant,
             "tilt_deg": tilt_deg,
             "sim": sim_name,
             "street_clutter": clutter,

@@ -181,7 +181,7 @@ def run_demo(
                 if worker.poll() is not None or time.monotonic() > deadline:
                     raise StartupError(f"the worker did not become ready (exit code {worker.poll()})")
             if rate_hz is None:
-                infer_ms = _time_one_sweep(session, listener, clouds, worker, ready_timeout_s)
+                infer_ms = _time_sweeps(session, listener, clouds, worker, ready_timeout_s)
                 rate_hz = plan_rate(infer_ms, len(sensors))
                 summary.rate_why = (
                     f"sized to this machine: a timed sweep took {infer_ms:.0f} ms, so {rate_hz:g} Hz keeps the worker "
@@ -265,7 +265,7 @@ def run_demo(
     return 0 if ok else 1
 
 
-def _time_one_sweep(
+def _time_sweeps(
     session, listener: OutputListener, clouds, worker, timeout_s: float, rounds: int = 2
 ) -> float:
     """Publish one sweep per sensor, ``rounds`` times in turn, and return the slowest model time (ms) the

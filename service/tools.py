@@ -273,9 +273,6 @@ class DetectionPairs:
             return None
         return (msg, other) if kind == "detections" else (other, msg)
 
-    def clear(self) -> None:
-        self.pending.clear()
-
 
 def format_detections(msg: DetectionsV1, latency: LatencyV1 | None = None) -> str:
     """One table row for a DetectionsV1."""

@@ -30,7 +30,7 @@ pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 pytest.importorskip("google.protobuf")
 
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
+from foxglove_ws import message_class  # noqa: E402
 
 from schemas import BoxV1, DetectionsV1, FrameTimingV1, HealthV1, LatencyV1, ModelInfoV1  # noqa: E402
 from service.codec import encode_cloud  # noqa: E402
@@ -108,27 +108,6 @@ def _bus_publishing(port: int) -> Iterator[threading.Event]:
         stop.set()
         thread.join(5.0)
         session.close()
-
-
-def _message_class(schema_name: str, descriptor_set: bytes):
-    fds = descriptor_pb2.FileDescriptorSet.FromString(descriptor_set)
-    pool = descriptor_pool.DescriptorPool()
-    pending = list(fds.file)
-    while pending:  # add files after their dependencies
-        added = [f for f in pending if all(_has_file(pool, d) for d in f.dependency)]
-        assert added, "unresolvable protobuf schema"
-        for f in added:
-            pool.Add(f)
-            pending.remove(f)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
-
-
-def _has_file(pool, name: str) -> bool:
-    try:
-        pool.FindFileByName(name)
-        return True
-    except KeyError:
-        return False
 
 
 def _check_scene_update(update) -> None:
@@ -230,9 +209,9 @@ def test_websocket_client_sees_channels_and_scene_updates_while_data_flows() -> 
                             got.setdefault(sub_id, msg[1 + 4 + 8 :])
                     assert set(got) == set(subs), f"messages only on {sorted(got)} ({retried} retries)"
                 stats = view.stats
-            update_cls = _message_class("foxglove.SceneUpdate", base64.b64decode(channels[subs[1]]["schema"]))
+            update_cls = message_class("foxglove.SceneUpdate", base64.b64decode(channels[subs[1]]["schema"]))
             _check_scene_update(update_cls.FromString(got[1]))
-            cloud_cls = _message_class("foxglove.PointCloud", base64.b64decode(channels[subs[2]]["schema"]))
+            cloud_cls = message_class("foxglove.PointCloud", base64.b64decode(channels[subs[2]]["schema"]))
             _check_point_cloud(cloud_cls.FromString(got[2]))
             assert LatencyV1.model_validate_json(got[3]).age_ms == 12.0
             assert stats.invalid == 0 and stats.shown["detections"] > 0 and stats.shown["clouds"] > 0
@@ -286,12 +265,12 @@ def test_cli_view_serves_the_channels_and_records_a_readable_mcap(tmp_path: Path
     assert counts["/fsd/latency"] > 0 and counts["/fsd/health"] > 0, counts
     assert HealthV1.model_validate_json(first["/fsd/health"]).worker_id == "w"
     _check_scene_update(
-        _message_class("foxglove.SceneUpdate", channels["/fsd/detections/front"].data).FromString(
+        message_class("foxglove.SceneUpdate", channels["/fsd/detections/front"].data).FromString(
             first["/fsd/detections/front"]
         )
     )
     _check_point_cloud(
-        _message_class("foxglove.PointCloud", channels["/lidar/front/points"].data).FromString(
+        message_class("foxglove.PointCloud", channels["/lidar/front/points"].data).FromString(
             first["/lidar/front/points"]
         )
     )
