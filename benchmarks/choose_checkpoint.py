@@ -3,7 +3,8 @@
 Evaluates every step_NNNNNN.pt a run kept (`fsd train --keep-checkpoints`) with `fsd eval` on --data (results
 cached beside each checkpoint as step_NNNNNN_<split kind>.json), prints one row per checkpoint (centre AP per
 class group, false positives per frame at the checkpoint's reporting threshold) and the chosen one: the
-highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out).
+highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out) among the
+checkpoints whose false positives per frame stay within --max-fp (decide it before the run; default: no limit).
 
     .venv/bin/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win \
         --data av1-val:../shared/data/real/argoverse1 [--print-path]
@@ -31,6 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", required=True, help="training run folder with step_*.pt")
     p.add_argument("--data", required=True, help="a real split, e.g. av1-val:DIR")
     p.add_argument("--print-path", action="store_true", help="print only the chosen checkpoint's path")
+    p.add_argument(
+        "--max-fp",
+        type=float,
+        default=None,
+        help="only checkpoints with at most this many false positives per frame (at their reporting score) qualify",
+    )
     args = p.parse_args(argv)
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
@@ -47,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
             result, _ = run_eval(str(ckpt), args.data, None, stability=False)
             cache.write_text(json.dumps(result, indent=2) + "\n")
         rows.append((ckpt, result["real"]))
-    best = max(rows, key=lambda r: objective(r[1]))
+    eligible = [r for r in rows if args.max_fp is None or r[1]["fp_per_frame"] <= args.max_fp]
+    if not eligible:
+        raise SystemExit(f"no checkpoint of {args.run} has at most {args.max_fp} false positives per frame")
+    best = max(eligible, key=lambda r: objective(r[1]))
     if args.print_path:
         print(best[0])
         return 0

@@ -101,11 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--sim",
-        choices=["training", "native"],
+        choices=["training", "native", "mixed"],
         default="training",
-        help="simulated training world: training (small frames: rays capped at 45k, 60 m, no street clutter) or "
+        help="simulated training world: training (small frames: rays capped at 45k, 60 m, no street clutter), "
         "native (each sensor style at its native resolution, rays to 120 m, objects to 80 m, street clutter on, "
-        "twin VLP-32C style; SimConfig.native). Default: training",
+        "twin VLP-32C style; SimConfig.native) or mixed (half of each, different scenes). Default: training",
     )
     tr.add_argument(
         "--street-clutter",
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="simulator: amount of extra street clutter in the training world (hedges, vegetation blobs, low "
         "walls, bins, cabinets, pillars; SimConfig.street_clutter; 0: off, 1: the trained amount; default: the "
-        "--sim world's own, 0 for training and 1 for native)",
+        "--sim world's own, 0 for training and 1 for native; with mixed, each world keeps its own)",
     )
     tr.add_argument("--device", default="cpu", help=DEVICE_HELP)
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")

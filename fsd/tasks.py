@@ -22,7 +22,7 @@ from fsd import viz
 from fsd.config import PRESETS, Precision, config_from_dict
 from fsd.data.calibrate import calibrate_frame
 from fsd.data.readers import infer_format, load_split, read_frame
-from fsd.data.sources import MixedTrainSource, SimTrainSource, eval_frames
+from fsd.data.sources import AlternatingSimSource, MixedTrainSource, SimTrainSource, eval_frames
 from fsd.errors import UserError
 from fsd.sim import SimConfig
 from fsd.sim.config import SensorStyle
@@ -90,15 +90,15 @@ def run_train(args):
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
     sim_name = getattr(args, "sim", "training") or "training"
-    if sim_name not in ("training", "native"):
-        raise SystemExit(f"--sim {sim_name!r}: expected training or native")
-    sim_cfg = SimConfig.training() if sim_name == "training" else SimConfig.native()
+    if sim_name not in ("training", "native", "mixed"):
+        raise SystemExit(f"--sim {sim_name!r}: expected training, native or mixed")
+    worlds = {"training": [SimConfig.training()], "native": [SimConfig.native()]}
+    worlds["mixed"] = worlds["training"] + worlds["native"]
     clutter = getattr(args, "street_clutter", None)
-    if clutter is None:
-        clutter = sim_cfg.street_clutter
-    if clutter < 0:
+    if clutter is not None and clutter < 0:
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
-    sim_cfg = replace(sim_cfg, street_clutter=clutter)
+    sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in worlds[sim_name]]
+    clutter_used = [c.street_clutter for c in sim_cfgs]
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -117,19 +117,24 @@ def run_train(args):
             "variant": variant or cfg.variant,
             "tilt_deg": tilt_deg,
             "sim": sim_name,
-            "street_clutter": clutter,
+            "street_clutter": clutter_used[0] if len(clutter_used) == 1 else clutter_used,
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,
             "trans_xy": trans_xy,
         },
     )
-    source = SimTrainSource(
-        args.num_frames,
-        sim_cfg=sim_cfg,
-        augment=tcfg.augment,
-        tilt_std=math.radians(tilt_deg),
-        trans_xy=trans_xy,
-    )
+    sims = [
+        SimTrainSource(
+            args.num_frames,
+            sim_cfg=c,
+            augment=tcfg.augment,
+            db_frames=200 // len(sim_cfgs),
+            tilt_std=math.radians(tilt_deg),
+            trans_xy=trans_xy,
+        )
+        for c in sim_cfgs
+    ]
+    source = sims[0] if len(sims) == 1 else AlternatingSimSource(*sims)
     if real_spec:
         try:
             real = load_split(real_spec)

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -249,7 +250,7 @@ def train(
         batch, targets = frames_to_batch(frames, cfg, device, step + tcfg.step_offset, tcfg.min_box_points)
         with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
             output = net(batch, targets)
-        loss = sum(output.losses.values())
+        loss = cast(torch.Tensor, sum(output.losses.values()))
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.unscale_(opt)

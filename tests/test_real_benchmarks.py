@@ -63,14 +63,18 @@ def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_
 
     from benchmarks.choose_checkpoint import main as choose
 
-    def real(vehicle, pedestrian):
+    def real(vehicle, pedestrian, fp):
         groups = {"vehicle": {"ap": vehicle}, "pedestrian": {"ap": pedestrian}, "cyclist": {"ap": None}}
-        return {"real": {"groups": groups, "fp_per_frame": 1.0, "score_thresh": 0.3}}
+        return {"real": {"groups": groups, "fp_per_frame": fp, "score_thresh": 0.3}}
 
-    for step, (v, p) in {1: (0.9, 0.2), 2: (0.8, 0.5), 3: (0.95, 0.3)}.items():
+    for step, (v, p, fp) in {1: (0.9, 0.2, 1.0), 2: (0.8, 0.5, 2.0), 3: (0.95, 0.3, 1.0)}.items():
         (tmp_path / f"step_{step:06d}.pt").write_bytes(b"")  # cached results below: never loaded
-        (tmp_path / f"step_{step:06d}_av1-val.json").write_text(json.dumps(real(v, p)))
+        (tmp_path / f"step_{step:06d}_av1-val.json").write_text(json.dumps(real(v, p, fp)))
     assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path"]) == 0
     assert capsys.readouterr().out.strip().endswith("step_000002.pt")
+    assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--max-fp", "1.5"]) == 0
+    assert capsys.readouterr().out.strip().endswith("step_000003.pt")  # step 2 has too many false positives
+    with pytest.raises(SystemExit, match="at most 0.5 false positives"):
+        choose(["--run", str(tmp_path), "--data", "av1-val:x", "--max-fp", "0.5"])
     with pytest.raises(SystemExit, match="real validation"):
         choose(["--run", str(tmp_path), "--data", "sim:val"])

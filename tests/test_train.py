@@ -227,3 +227,18 @@ def test_dense_counterpart_fine_tunes_from_its_checkpoint_with_its_own_grid(tmp_
     assert b["total_steps"] == a["total_steps"] + 1
     assert main(["train", "--init", str(first / "model.pt"), "--variant", "full", *common,
                  "--out", str(tmp_path / "c")]) == 2  # fmt: skip
+
+
+def test_mixed_sim_source_alternates_worlds_by_index():
+    """`fsd train --sim mixed`: even pool indices come from the first world, odd ones from the second."""
+    import numpy as np
+
+    from fsd.data.sources import AlternatingSimSource
+
+    sparse = replace(SIM, max_rays=2000)
+    a, b = SimTrainSource(2, sparse, augment=False), SimTrainSource(2, SIM, augment=False)
+    mixed = AlternatingSimSource(a, b)
+    rng = np.random.default_rng(0)
+    assert torch.equal(torch.as_tensor(mixed(0, rng).points), torch.as_tensor(a.frame(0).points))
+    assert torch.equal(torch.as_tensor(mixed(1, rng).points), torch.as_tensor(b.frame(1).points))
+    assert len(a.frame(0).points) <= 2000 < len(b.frame(1).points)

@@ -52,6 +52,23 @@ class SimTrainSource:
         return augment(frame, rng, self.augment_cfg, self.db)
 
 
+class AlternatingSimSource:
+    """frame_source(index, rng) over two simulated worlds: even pool indices from `even`, odd ones from `odd`.
+
+    `fsd train --sim mixed` uses it to keep the capped training world (sparse sensors, the simulated test split's
+    world) beside the native-resolution one, half and half, with different scenes in each (index i of one world is
+    never drawn beside index i of the other). Both sources keep their own ground-truth database.
+    """
+
+    def __init__(self, even: SimTrainSource, odd: SimTrainSource) -> None:
+        self.even = even
+        self.odd = odd
+        self.augment_cfg = even.augment_cfg
+
+    def __call__(self, index: int, rng: np.random.Generator) -> Frame:
+        return (self.odd if index % 2 else self.even)(index, rng)
+
+
 class MixedTrainSource:
     """frame_source(index, rng) drawing a real labelled frame with probability real_share, else `sim`'s frame.
 
