@@ -56,6 +56,8 @@ test-slow: $(STAMP)
 
 # The quick product benchmarks on the shipped weights, a few minutes (docs/BENCHMARKS.md): detector latency on the
 # AV2 sweep, a batch of 4 against 4 calls, FSD against dense across ranges. Results go to $(BENCH_OUT), not docs/.
+# The real clouds come from the folder FSD_REAL_DATA names (docs/ARCHITECTURE.md, "Real data"); without it,
+# simulated ones. The service suites below take their KITTI scans from it the same way.
 BENCH_OUT ?= runs/bench
 bench: $(STAMP)
 	mkdir -p $(BENCH_OUT)

@@ -1,7 +1,8 @@
 """Batching (issue 15): one call on a batch of S clouds against S single calls, same detector, same clouds.
 
-Clouds: the 4 real KITTI scans beside the repository, lifted into the canonical frame (z + 1.73 m), else
-simulated frames. Rounds alternate the two ways so load on a shared box hits both alike; medians are reported.
+Clouds: the 4 real KITTI scans of the real-data folder ($FSD_REAL_DATA), lifted into the canonical frame
+(z + 1.73 m), else simulated frames. Rounds alternate the two ways so load on a shared box hits both alike; medians
+are reported.
     .venv/bin/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json runs/bench_batch.json
 """
 
@@ -20,14 +21,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fsd.data.real_data import KITTI_SCANS, real_data_files  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
 from fsd.ops.hardware import machine_info  # noqa: E402
 
-KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
-
 
 def clouds(count: int) -> tuple[list[np.ndarray], str]:
-    paths = sorted(KITTI_DIR.glob("*.bin"))[:count]
+    paths = real_data_files(KITTI_SCANS)[:count]
     if len(paths) == count:
         out = []
         for p in paths:

@@ -7,7 +7,9 @@ highest mean of the vehicle and pedestrian APs (groups without labels in the spl
 checkpoints whose false positives per frame stay within --max-fp (decide it before the run; default: no limit).
 
     .venv/bin/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win \
-        --data av1-val:../shared/data/real/argoverse1 [--print-path]
+        [--data av1-val:DIR] [--print-path]
+
+--data defaults to the Argoverse 1 log's last third in the real-data folder, av1-val:$FSD_REAL_DATA/argoverse1.
 """
 
 from __future__ import annotations
@@ -26,11 +28,16 @@ def objective(real: dict) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fsd.data.real_data import resolve_real_data
     from fsd.tasks import run_eval
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", required=True, help="training run folder with step_*.pt")
-    p.add_argument("--data", required=True, help="a real split, e.g. av1-val:DIR")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="a real split, e.g. av1-val:DIR (default: av1-val:$FSD_REAL_DATA/argoverse1)",
+    )
     p.add_argument("--print-path", action="store_true", help="print only the chosen checkpoint's path")
     p.add_argument(
         "--max-fp",
@@ -39,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         help="only checkpoints with at most this many false positives per frame (at their reporting score) qualify",
     )
     args = p.parse_args(argv)
+    if args.data is None:
+        args.data = f"av1-val:{resolve_real_data(None, '--data') / 'argoverse1'}"
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
     kind = args.data.partition(":")[0]

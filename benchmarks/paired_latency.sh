@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Paired latency (issue 15): the shipped detector of a base commit against this checkout's, on the real AV2
 # sweep, `fsd bench latency` in alternating processes (so load on a shared box hits both alike).
-#   bash benchmarks/paired_latency.sh [BASE=9a5db00] [ROUNDS=3] [THREADS=2] [OUT=runs/paired_latency]
+#   bash benchmarks/paired_latency.sh [BASE=9a5db00] [ROUNDS=3] [THREADS=2] [OUT=runs/paired_latency] [SWEEP]
+# SWEEP: a point file; default: the first AV2 sweep of the real-data folder ($FSD_REAL_DATA, docs/ARCHITECTURE.md).
 # Prints each run's median and stages, then the ratio of the medians of the per-round medians.
 set -euo pipefail
 BASE=${1:-9a5db00}
@@ -10,8 +11,10 @@ THREADS=${3:-2}
 OUT=${4:-runs/paired_latency}
 ROOT=$(pwd)
 PY=$ROOT/.venv/bin/python
-SWEEP=$ROOT/../shared/data/real/av2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/sensors/lidar/315966265259836000.feather
-[ -f "$SWEEP" ] || { echo "needs the AV2 fixture: $SWEEP"; exit 1; }
+SWEEP=${5:-$("$PY" -c "from fsd.data.real_data import first_av2_sweep as f; print(f() or '')")}
+[ -n "$SWEEP" ] || { echo "no AV2 sweep: pass SWEEP (the 5th argument) or set FSD_REAL_DATA"; exit 1; }
+[ -f "$SWEEP" ] || { echo "no such point file: $SWEEP"; exit 1; }
+SWEEP=$(cd "$(dirname "$SWEEP")" && pwd)/$(basename "$SWEEP")
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 tmp=$(mktemp -d)

@@ -1,15 +1,16 @@
-"""The real-scan benchmark: every labelled real set beside the repository, for one or more checkpoints.
+"""The real-scan benchmark: every labelled real set of the real-data folder, for one or more checkpoints.
 
-Sets (those present under ../shared/data/real): the KITTI fixtures (4 HDL-64 scans, labels in the front
-camera's view), the nuScenes sweep (HDL-32), the AV2 sweeps (2 x VLP-32C) and the Argoverse 1 validation
-sweeps (the log's last third in time, av1-val). Each set is scored with fsd.evaluate.evaluate_real:
-centre-distance AP at 1 m within 60 m per class group (vehicle / pedestrian / cyclist, objects with at least
-20 / 10 / 10 points), false positives per frame at the reporting score (a detection more than 2 m from every
-label of any class, inside the labelled region), and the stability block (boxes kept within 0.2 m after a
-1 cm lift, a 4 cm and a 4.8 m shift along x). Prints one Markdown row per set and checkpoint.
+Sets (those present in the real-data folder: --real-data DIR, else $FSD_REAL_DATA; docs/ARCHITECTURE.md, "Real
+data"): the KITTI fixtures (4 HDL-64 scans, labels in the front camera's view), the nuScenes sweep (HDL-32), the
+AV2 sweeps (2 x VLP-32C) and the Argoverse 1 validation sweeps (the log's last third in time, av1-val). Each set
+is scored with fsd.evaluate.evaluate_real: centre-distance AP at 1 m within 60 m per class group (vehicle /
+pedestrian / cyclist, objects with at least 20 / 10 / 10 points), false positives per frame at the reporting
+score (a detection more than 2 m from every label of any class, inside the labelled region), and the stability
+block (boxes kept within 0.2 m after a 1 cm lift, a 4 cm and a 4.8 m shift along x). Prints one Markdown row per
+set and checkpoint.
 
     .venv/bin/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt,benchmarks/weights/dense_cpu.pt \
-        [--score 0.3] [--sets kitti,nuscenes,av2,av1-val] [--json docs/metrics/real_frames.json]
+        [--score 0.3] [--sets kitti,nuscenes,av2,av1-val] [--real-data DIR] [--json docs/metrics/real_frames.json]
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-REAL = ROOT.parent / "shared" / "data" / "real"
 
 #: set name -> fsd.data.readers.load_split spec (relative to the real-data folder).
 SETS = {
@@ -35,13 +35,13 @@ SETS = {
 }
 
 
-def load_sets(names: list[str]):
-    """(name, frames) of each set present."""
+def load_sets(names: list[str], real: Path):
+    """(name, frames) of each set present in the real-data folder `real`."""
     from fsd.data.readers import load_split
 
     out = []
     for name in filter(None, names):
-        spec = SETS[name].format(real=REAL)
+        spec = SETS[name].format(real=real)
         try:
             out.append((name, load_split(spec)))
         except FileNotFoundError:
@@ -63,6 +63,7 @@ def score_set(detector, frames, score: float | None, stability: bool = True) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fsd.data.real_data import resolve_real_data
     from fsd.detector import load_detector
     from fsd.ops.hardware import machine_info
 
@@ -70,15 +71,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default="fsd/weights/cpu.pt", help="comma list of checkpoints")
     p.add_argument("--score", type=float, default=None, help="reporting score (default: each checkpoint's)")
     p.add_argument("--sets", default=",".join(SETS))
+    p.add_argument("--real-data", default=None, help="the real-data folder (default: $FSD_REAL_DATA)")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--no-stability", action="store_true")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if not REAL.exists():
-        raise SystemExit(f"{REAL} not found")
-    sets = load_sets(args.sets.split(","))
+    real = resolve_real_data(args.real_data, "--real-data")
+    if not real.is_dir():
+        raise SystemExit(f"real-data folder {real} not found")
+    sets = load_sets(args.sets.split(","), real)
     stab_names = ("lift_1cm", "shift_4cm", "shift_4.8m")
     print(
         "| set | frames | checkpoint | vehicle AP | pedestrian AP | cyclist AP | FP/frame (score) | kept 1 cm lift | kept 4 cm shift | kept 4.8 m shift |"

@@ -54,7 +54,7 @@ torch.save(c, 'fsd/weights/cpu.pt')"
 #     Argoverse 1 log's first two thirds (40% of the frames; real pedestrians pasted into real scans), attention
 #     groups cut per window (flat_block 1), random x/y translation of std 3 m; the checkpoint and the reporting
 #     threshold chosen on the log's last third (av1-val), never on the fixture frames (docs/TRAINING.md).
-AV1=../shared/data/real/argoverse1
+AV1=${FSD_REAL_DATA:?set FSD_REAL_DATA to the real-data folder (docs/ARCHITECTURE.md, "Real data")}/argoverse1
 git show edfe6d9:fsd/weights/cpu.pt > runs/cpu_edfe6d9.pt
 OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_edfe6d9.pt --flat-block 1 --data "sim+av1-train:$AV1" --real-share 0.4 \
   --trans-xy 3 --seg-class-weight 1,1,1,3,3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 \

@@ -31,9 +31,6 @@ from service.settings import load_client_settings  # noqa: E402
 from service.tools import query_health  # noqa: E402
 from service.transport import open_session  # noqa: E402
 
-#: Real KITTI scans shipped beside the repository (~120k points each, sensor frame, ground at z = -1.73 m).
-KITTI_DIR = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training" / "velodyne"
-
 
 def machine() -> str:
     """One line naming the machine: host, CPU model and torch's capability, cpus, load, python, torch."""
@@ -247,16 +244,18 @@ def longest_gaps(
 
 
 def real_sized_frames(files: list[Path] | None, sim_fallback: int = 4) -> tuple[list, str]:
-    """Real-sized clouds in their sensor frame: KITTI scans (~120k points) if present, else sim (~100k).
+    """Real-sized clouds in their sensor frame: `files`, else the KITTI scans of the real-data folder
+    ($FSD_REAL_DATA; ~120k points each, ground at z = -1.73 m) if there are any, else sim (~100k).
 
     Returns (CloudFrame list, description). KITTI scans are published in the Velodyne frame (frame_id
     'sensor'): the worker is given z_offset 1.73 for each sensor. Simulated benchmark frames are canonical.
     """
     import numpy as np
 
+    from fsd.data.real_data import KITTI_SCANS, real_data_files
     from service.tools import CloudFrame, file_frames
 
-    paths = files if files is not None else sorted(KITTI_DIR.glob("*.bin"))
+    paths = files if files is not None else real_data_files(KITTI_SCANS)
     if paths:
         frames = file_frames(list(paths), None, "sensor")
         what = f"{len(frames)} KITTI scans, {int(np.mean([len(f.points) for f in frames]))} points mean"

@@ -1,11 +1,11 @@
 """How simulated frames compare with real ones: the statistics behind the sim-to-real gap.
 
 For the simulator's training preset (and --preset benchmark, or "native": the training preset without its
-ray cap) and for each real set beside the repository (KITTI, nuScenes, AV2, AV1; all canonical frames),
-prints per set: points per frame, the 99th percentile of the BEV range, the share of points more than 2 m
-above the ground, the median points on labelled objects 15-25 m away (vehicles and pedestrians; every
-labelled object there, occluded ones included) and, with --checkpoint, the share of points the detector
-segments as foreground (any class over its grouping threshold).
+ray cap) and for each real set of the real-data folder (KITTI, nuScenes, AV2, AV1; all canonical frames;
+--real-data DIR, else $FSD_REAL_DATA), prints per set: points per frame, the 99th percentile of the BEV range,
+the share of points more than 2 m above the ground, the median points on labelled objects 15-25 m away
+(vehicles and pedestrians; every labelled object there, occluded ones included) and, with --checkpoint, the
+share of points the detector segments as foreground (any class over its grouping threshold).
 
     .venv/bin/python benchmarks/sim_vs_real.py [--sim-frames 20] [--checkpoint fsd/weights/cpu.pt] [--json out.json]
 """
@@ -80,6 +80,7 @@ def foreground_share(detector, frames: list[Frame]) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fsd.data.real_data import resolve_real_data
     from fsd.sim import SimConfig, SimDataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -88,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"
     )
-    p.add_argument("--sets", default=",".join(SETS))
+    p.add_argument("--sets", default=",".join(SETS), help="real sets (empty: none)")
+    p.add_argument("--real-data", default=None, help="the real-data folder (default: $FSD_REAL_DATA)")
     p.add_argument("--checkpoint", default=None, help="also measure the foreground share with this model")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -103,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         ds = SimDataset("val", args.sim_frames, cfg)
         label = f"sim {name}" + (f" ({args.sensor})" if args.sensor else "")
         sources.append((label, [ds[i] for i in range(len(ds))]))
-    sources += load_sets(args.sets.split(","))
+    names = [n for n in args.sets.split(",") if n]
+    if names:
+        sources += load_sets(names, resolve_real_data(args.real_data, "--real-data"))
     detector = None
     if args.checkpoint:
         from fsd.detector import load_detector

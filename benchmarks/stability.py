@@ -1,12 +1,13 @@
 """How steady the detector's boxes are under small changes of the input (issue 17).
 
-For each real scan beside the repository (KITTI, nuScenes, AV2; the reader's configured canonical frame): the
-share of boxes (score >= --score) with a box within 0.2 m (3D centre) after (a) lifting the cloud by --lift metres
-and (b) replacing the reader's mounting by the estimate from the scan itself (the readers' ground_z_offset="auto",
-fsd.data.calibrate), both compared in the sensor frame, and the box counts of (b). Rows for each --flat-block value
-(encoder.flat_block at inference; default: the checkpoint's). With --rigid, also (c) the configured cloud moved
-by --shift metres along x and (d) turned by --yaw degrees about z, boxes moved back: rigid motions far smaller than
-the voxel, which a detector should follow box for box; they show how much of (b) is the detector, not the estimate.
+For each real scan of the real-data folder (--real-data DIR, else $FSD_REAL_DATA: its KITTI, nuScenes and AV2
+scans; the reader's configured canonical frame): the share of boxes (score >= --score) with a box within 0.2 m (3D
+centre) after (a) lifting the cloud by --lift metres and (b) replacing the reader's mounting by the estimate from
+the scan itself (the readers' ground_z_offset="auto", fsd.data.calibrate), both compared in the sensor frame, and
+the box counts of (b). Rows for each --flat-block value (encoder.flat_block at inference; default: the
+checkpoint's). With --rigid, also (c) the configured cloud moved by --shift metres along x and (d) turned by --yaw
+degrees about z, boxes moved back: rigid motions far smaller than the voxel, which a detector should follow box for
+box; they show how much of (b) is the detector, not the estimate.
     .venv/bin/python benchmarks/stability.py --flat-block 0,8 [--rigid]
 """
 
@@ -24,22 +25,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fsd.data.readers import read_frame  # noqa: E402
+from fsd.data.real_data import AV2_SWEEPS, KITTI_SCANS, resolve_real_data  # noqa: E402
 from fsd.detector import load_detector  # noqa: E402
 from fsd.evaluate import kept_boxes  # noqa: E402
 from fsd.model.sst import SparseWindowEncoder  # noqa: E402
 from fsd.structures import transform_points  # noqa: E402
 
-REAL = ROOT.parent / "shared" / "data" / "real"
-KITTI_DIR = REAL / "kitti" / "training" / "velodyne"
-NUS = REAL / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
-AV2_LIDAR = REAL / "av2" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede" / "sensors" / "lidar"
 
-
-def real_scans() -> list[tuple[str, Path]]:
-    """(name, path) of the real scans present: KITTI velodyne, the nuScenes LIDAR_TOP sweep, the AV2 sweeps."""
-    out = [(f"kitti/{p.stem}", p) for p in sorted(KITTI_DIR.glob("*.bin"))]
-    out += [("nuscenes", NUS)] if NUS.exists() else []
-    out += [(f"av2/{p.stem[-6:]}", p) for p in sorted(AV2_LIDAR.glob("*.feather"))]
+def real_scans(real: Path) -> list[tuple[str, Path]]:
+    """(name, path) of the real scans in the real-data folder `real`: KITTI velodyne scans, the nuScenes
+    LIDAR_TOP sweeps, the AV2 sweeps."""
+    out = [(f"kitti/{p.stem}", p) for p in sorted(real.glob(KITTI_SCANS))]
+    nus = sorted(real.glob("nuscenes/*.pcd.bin"))
+    out += [("nuscenes" if len(nus) == 1 else f"nuscenes/{p.name.split('.')[0]}", p) for p in nus]
+    out += [(f"av2/{p.stem[-6:]}", p) for p in sorted(real.glob(AV2_SWEEPS))]
     return out
 
 
@@ -66,11 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rigid", action="store_true", help="add the rigid-motion rows (c) and (d)")
     ap.add_argument("--shift", type=float, default=0.2)
     ap.add_argument("--yaw", type=float, default=0.5)
+    ap.add_argument("--real-data", default=None, help="the real-data folder (default: $FSD_REAL_DATA)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    scans = real_scans()
+    real = resolve_real_data(args.real_data, "--real-data")
+    scans = real_scans(real)
     if not scans:
-        print(f"no real scans in {REAL}")
+        print(f"no real scans in {real}")
         return 1
     det = load_detector(args.checkpoint)
     base = det.model.cfg

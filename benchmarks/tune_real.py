@@ -1,7 +1,9 @@
 """Inference settings of a checkpoint judged on a REAL validation split (default: the AV1 log's last third).
 
     .venv/bin/python benchmarks/tune_real.py --checkpoint fsd/weights/cpu.pt \
-        --data av1-val:../shared/data/real/argoverse1 [--json out.json] [--write OUT.pt --pick NAME]
+        [--data av1-val:DIR] [--json out.json] [--write OUT.pt --pick NAME]
+
+--data defaults to av1-val:$FSD_REAL_DATA/argoverse1 (the real-data folder: docs/ARCHITECTURE.md, "Real data").
 
 Each candidate overrides the grouping (foreground thresholds, the per-voxel foreground cap, the frame caps)
 and is scored with fsd.evaluate.evaluate_real (centre AP per class group, false positives per frame at each
@@ -54,13 +56,14 @@ def apply(model, cfg) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fsd.data.real_data import resolve_real_data
     from fsd.data.sources import eval_frames
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate_real, stability
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="fsd/weights/cpu.pt")
-    ap.add_argument("--data", default="av1-val:../shared/data/real/argoverse1")
+    ap.add_argument("--data", default=None, help="a real split (default: av1-val:$FSD_REAL_DATA/argoverse1)")
     ap.add_argument("--only", default=None, help="comma list of candidate names to run")
     ap.add_argument("--report", default="0.3,0.4,0.5", help="comma list of reporting scores to count FPs at")
     ap.add_argument("--threads", type=int, default=0)
@@ -72,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         "--report-thresh", type=float, default=None, help="InferenceConfig.report_thresh written by --write"
     )
     args = ap.parse_args(argv)
+    if args.data is None:
+        args.data = f"av1-val:{resolve_real_data(None, '--data') / 'argoverse1'}"
     if args.threads:
         torch.set_num_threads(args.threads)
     detector = load_detector(args.checkpoint)

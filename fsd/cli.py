@@ -210,7 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="checkpoint file (.pt) or preset name (default: --preset's shipped weights)",
     )
-    la.add_argument("--input", default=None, help="point-cloud file (default: AV2 fixture or a sim frame)")
+    la.add_argument(
+        "--input",
+        default=None,
+        help="point-cloud file (default: the first AV2 sweep under $FSD_REAL_DATA, else a simulated frame)",
+    )
     la.add_argument("--format", default=None)
     la.add_argument("--runs", type=int, default=10)
     la.add_argument("--warmup", type=int, default=2)
@@ -244,7 +248,9 @@ def build_bench_range_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fsd bench range", description=str(range_bench.__doc__).splitlines()[0])
     p.add_argument("--ranges", default="50,75,100,150,200", help="perception ranges R (|x|,|y| <= R), metres")
     p.add_argument(
-        "--input", default=None, help="point file (default: the AV2 sweep in ../shared when present)"
+        "--input",
+        default=None,
+        help="point file (default: the first AV2 sweep under $FSD_REAL_DATA when there is one)",
     )
     p.add_argument("--format", default=None, help="reader format of --input (default: inferred)")
     p.add_argument(
@@ -310,7 +316,8 @@ def bench_range_main(argv: list[str] | None = None) -> int:
         return 2
     if not inputs:
         print(
-            "fsd bench range: no input (no --input, no AV2 sweep found, --sim-seeds empty)", file=sys.stderr
+            "fsd bench range: no input (no --input, no AV2 sweep under $FSD_REAL_DATA, --sim-seeds empty)",
+            file=sys.stderr,
         )
         return 2
     report = run_benchmark(inputs, ranges, sparsities, args)

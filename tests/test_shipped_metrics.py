@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from fsd.data.real_data import real_data_root
 from fsd.tasks import run_eval
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ def test_shipped_weights_reproduce_committed_table():
     _check(ROOT / "docs" / "metrics" / "fsd_sim_test.json")
 
 
-REAL = ROOT.parent / "shared" / "data" / "real" / "argoverse1"
+REAL = real_data_root() / "argoverse1"  # $FSD_REAL_DATA, which tests/conftest.py defaults
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the real Argoverse 1 log is not beside the repository")

@@ -5,25 +5,23 @@ from __future__ import annotations
 import resource
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from fsd.data.real_data import first_av2_sweep
 from fsd.ops.hardware import machine_info
-
-AV2_FIXTURE = (
-    Path(__file__).resolve().parents[2]
-    / "../shared/data/real/av2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
-)
 
 
 def default_cloud() -> tuple[np.ndarray, str]:
-    """The real AV2 sweep when the fixtures are present, else a simulated 200 m frame."""
-    if AV2_FIXTURE.exists():
+    """The first AV2 sweep of the real-data folder ($FSD_REAL_DATA) when there is one, else a simulated 200 m
+    frame."""
+    sweep = first_av2_sweep()
+    if sweep is not None:
         from fsd.data.av2 import read_av2_sweep
 
-        return read_av2_sweep(AV2_FIXTURE.resolve()).points, f"av2:{AV2_FIXTURE.resolve().name}"
+        log = sweep.resolve().parents[2]
+        return read_av2_sweep(log, int(sweep.stem)).points, f"av2:{log.name}"
     from fsd.sim import SimConfig, simulate_frame
 
     return simulate_frame(2_000_000, SimConfig.benchmark()).points, "sim:benchmark:2000000"

@@ -15,9 +15,10 @@ first: pinned, each large allocation is a fresh mmap, page-faulted on first touc
 with many mid-size tensors, most), so the timed runs use glibc's warmed-up thresholds (32 MiB mmap, 64 MiB trim). CUDA: torch.cuda.max_memory_allocated minus the
 allocation before the forward.
 
-Inputs: the real Argoverse 2 sweep in ../shared/data/real/av2 when present (or --input FILE) and simulated
-200 m scenes (SimConfig.benchmark()). Sparsity (paper Table 4): `none`; `noground`: points with z < 0.2 m in
-the canonical frame removed; `corridor` (simulated scenes only): only points with |y| < 10 m (a road ROI).
+Inputs: --input FILE, else the first Argoverse 2 sweep of the real-data folder when there is one ($FSD_REAL_DATA;
+docs/ARCHITECTURE.md, "Real data"), and simulated 200 m scenes (SimConfig.benchmark()). Sparsity (paper Table 4):
+`none`; `noground`: points with z < 0.2 m in the canonical frame removed; `corridor` (simulated scenes only): only
+points with |y| < 10 m (a road ROI).
 
 FSD with random weights (no shipped `cpu` weights) would find no foreground and skip grouping, SIR and group
 correction; for a fair cost its thresholds are then opened (every point is a foreground candidate) so every
@@ -45,22 +46,11 @@ import numpy as np
 import torch
 
 from fsd.config import FSDConfig
+from fsd.data.real_data import first_av2_sweep
 from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
 from fsd.model.types import PointBatch
 from fsd.ops.hardware import cpu_capability, cpu_model
 
-REPO = Path(__file__).resolve().parents[2]
-AV2_LOG = (
-    REPO
-    / ".."
-    / "shared"
-    / "data"
-    / "real"
-    / "av2"
-    / "sensor"
-    / "val"
-    / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
-)
 SPARSITIES = ("none", "noground", "corridor")
 GROUND_Z = 0.2  # m, canonical frame: points below are "ground" for the noground variant
 CORRIDOR_Y = 10.0  # m, |y| half-width of the road corridor
@@ -79,7 +69,7 @@ class BenchInput:
 def load_inputs(
     path: str | None, fmt: str | None, sim_seeds: list[int], real: bool = True
 ) -> list[BenchInput]:
-    """The real cloud (--input, else the AV2 fixture sweep when present) and simulated benchmark scenes."""
+    """The real cloud (--input, else the first AV2 sweep under $FSD_REAL_DATA, if any) and simulated scenes."""
     out = []
     if not real:
         pass
@@ -88,10 +78,10 @@ def load_inputs(
 
         frame = read_frame(path, fmt)
         out.append(BenchInput(str(path), "real", np.asarray(frame.points, np.float32)[:, :4]))
-    elif AV2_LOG.resolve().is_dir():
+    elif (sweep := first_av2_sweep()) is not None:
         from fsd.data.av2 import read_av2_sweep
 
-        frame = read_av2_sweep(AV2_LOG.resolve())
+        frame = read_av2_sweep(sweep.resolve().parents[2], int(sweep.stem))
         out.append(BenchInput(frame.name, "real", np.asarray(frame.points, np.float32)[:, :4]))
     if sim_seeds:
         from fsd.sim import SimConfig, simulate_frame

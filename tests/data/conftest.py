@@ -7,7 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REAL_DIR = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real").resolve()
+from fsd.data.real_data import real_data_root
+
+#: $FSD_REAL_DATA (tests/conftest.py defaults it to the fixtures beside the clone).
+REAL_DIR = real_data_root().resolve()
 
 
 def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from shapely.geometry import Polygon
 
+from fsd.data.real_data import real_data_root
 from fsd.ops import boxes as box_ops
 from fsd.ops.boxes import (
     batched_nms_bev,
@@ -237,7 +237,7 @@ def test_large_pairs_do_not_need_dense_memory():
 def test_av2_stored_point_counts_are_reproduced():
     """Counting with points_in_boxes_pairs gives AV2's num_interior_pts for every box of the real fixture."""
     feather = pytest.importorskip("pyarrow.feather")
-    root = Path(__file__).resolve().parents[2] / "../shared/data/real/av2/sensor/val"
+    root = real_data_root() / "av2" / "sensor" / "val"  # $FSD_REAL_DATA, which tests/conftest.py defaults
     logs = sorted(root.glob("*")) if root.is_dir() else []
     if not logs:
         pytest.skip("AV2 fixture not present")

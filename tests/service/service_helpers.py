@@ -12,9 +12,11 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from fsd.data.real_data import real_data_root
+
 ROOT = Path(__file__).resolve().parents[2]
-#: The real LiDAR fixtures (tests that use them skip when ../shared is absent).
-REAL_DIR = (ROOT / ".." / "shared" / "data" / "real").resolve()
+#: The real LiDAR fixtures, $FSD_REAL_DATA (tests/conftest.py defaults it; tests that use them skip when absent).
+REAL_DIR = real_data_root().resolve()
 KITTI_SCAN = REAL_DIR / "kitti" / "training" / "velodyne" / "000000.bin"
 
 
