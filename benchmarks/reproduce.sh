@@ -1,118 +1,186 @@
 #!/usr/bin/env bash
-# Reproduces the numbers in docs/TRAINING.md and docs/BENCHMARKS.md on the 2-core CPU box: about five hours
-# of training for the shipped model and about an hour for the ablation (one torch thread each),
-# then a few minutes of tuning, evaluation and benchmarks. Run from the repository root after `make venv`.
+# The shipped recipe from scratch (docs/TRAINING.md): simulated pre-training (stage 1), the real-mix fine-tune on
+# the first two thirds of the Argoverse 1 log (stage 2), the checkpoint and the reporting threshold chosen on its
+# last third (av1-val), then the evaluation tables and the benchmarks of docs/TRAINING.md and docs/BENCHMARKS.md.
+# About seven hours of FSD training on the 2-core CPU box at one torch thread, the dense counterpart and the
+# Table 5 ablation about two more, then an hour of evaluation and benchmarks. From the repository root, after
+# `make venv`:
+#
+#   FSD_REAL_DATA=/path/to/real bash benchmarks/reproduce.sh [--dry-run]
+#
+# FSD_REAL_DATA: the real-data folder (docs/ARCHITECTURE.md, "Real data"); the recipe reads its argoverse1/ and
+#   the evaluation every set in it.
+# --dry-run (or DRY_RUN=1): print every command, run none.
+# RUNS (default runs/reproduce): where the training runs go. STUDIES=1: also the side studies of docs/TRAINING.md
+#   that were evaluated and not shipped. REPORT (default 0.5): the reporting threshold, read off tune_real's table.
+# It writes fsd/weights/cpu.pt, benchmarks/weights/dense_cpu.pt and docs/metrics/*.json.
 set -euo pipefail
+DRY_RUN=${DRY_RUN:-0}
+for arg in "$@"; do
+  case $arg in
+    --dry-run) DRY_RUN=1 ;;
+    *) echo "reproduce.sh: unknown argument $arg (only --dry-run)" >&2; exit 2 ;;
+  esac
+done
+if [ -z "${FSD_REAL_DATA:-}" ]; then
+  echo 'reproduce.sh: set FSD_REAL_DATA to the real-data folder (docs/ARCHITECTURE.md, "Real data")' >&2
+  exit 2
+fi
+REAL=$FSD_REAL_DATA
+AV1=$REAL/argoverse1
+if [ "$DRY_RUN" != 1 ] && [ ! -d "$AV1" ]; then
+  echo "reproduce.sh: no Argoverse 1 logs at $AV1 (FSD_REAL_DATA=$REAL)" >&2
+  exit 2
+fi
 BIN=.venv/bin
-STEPS=${STEPS:-5000}
-mkdir -p runs docs/metrics
+RUNS=${RUNS:-runs/reproduce}
+STUDIES=${STUDIES:-0}
+REPORT=${REPORT:-0.5}
+export OMP_NUM_THREADS=1
 
-# 1. The shipped model: FSD `cpu` preset (softmax segmentation, metric votes, full heading, NMS'd training
-#    proposals; docs/TRAINING.md) on simulated data, seed 0, one torch thread.
-OMP_NUM_THREADS=1 $BIN/fsd train --preset cpu --data sim --steps "$STEPS" --batch-size 2 --num-frames 2000 \
-  --ckpt-every 200 --seed 0 --threads 1 --out runs/cpu_v4
+# show CMD...: print the command on one line, as a shell would read it back ("+ " first).
+show() {
+  local line='+' arg safe='^[A-Za-z0-9_./:,=+@%-]+$'
+  for arg in "$@"; do
+    if [[ $arg =~ $safe ]]; then line+=" $arg"; else line+=" '${arg//\'/\'\\\'\'}'"; fi
+  done
+  printf '%s\n' "$line"
+}
 
-# 1b. The stage-2 reversed-heading head on the frozen detector (docs/TRAINING.md: the shipped head took the same
-#     number of head steps, started on an earlier checkpoint of this run and grafted; this is the plain route).
-OMP_NUM_THREADS=2 $BIN/fsd train --init runs/cpu_v4/model.pt --stage2-direction --train-only correction.flip \
-  --steps 2500 --lr 2e-3 --ckpt-every 500 --seed 3 --threads 2 --out runs/cpu_v4_flip
+# run CMD...: show the command, then run it unless this is a dry run.
+run() {
+  show "$@"
+  if [ "$DRY_RUN" != 1 ]; then "$@"; fi
+}
 
-# 1b'. The shipped detector: a fine-tune of the checkpoint shipped until 2026-12-15 (1 + 1b, grafted, with its
-#      validation-tuned inference settings; commit a5d23a5) with the encoder's flat groups cut per 8 x 8 windows,
-#      every weight trained jointly, the heading head included (docs/TRAINING.md).
-git show a5d23a5:fsd/weights/cpu.pt > runs/cpu_v4_shipped.pt
-OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_v4_shipped.pt --flat-block 8 --steps 4500 --lr 1e-3 --seed 7 \
-  --threads 1 --out runs/cpu_v5_fb8
+# pick VAR PLACEHOLDER CMD...: like run; VAR takes the command's output (PLACEHOLDER in a dry run).
+pick() {
+  local var=$1 placeholder=$2 out
+  shift 2
+  show "$@"
+  if [ "$DRY_RUN" = 1 ]; then
+    out=$placeholder
+  else
+    out=$("$@")
+  fi
+  printf -v "$var" '%s' "$out"
+}
 
-# 1c. The equal-budget dense counterpart (same steps and seed), committed as benchmarks/weights/dense_cpu.pt.
-OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2 --steps "$STEPS" --seed 0 \
-  --threads 2 --out runs/dense_v4
-cp runs/dense_v4/model.pt benchmarks/weights/dense_cpu.pt
+run mkdir -p "$RUNS" docs/metrics
 
-# 2. Inference-time settings. The fine-tune keeps the thresholds, links and caps chosen on validation for the
-#    checkpoint it started from; the shipped one adds the per-voxel foreground cap. The tuning run below (its
-#    candidates in docs/metrics/fsd_tuning.json) prefers 0.6x thresholds, 1.5x longer links and the product score
-#    (+0.9 mean AP on validation) but those double the false positives on the real frames (docs/TRAINING.md), so
-#    its --write is not used.
-$BIN/python benchmarks/tune_inference.py --checkpoint runs/cpu_v5_fb8/model.pt --frames 40 \
+# ---- Stage 1: simulated pre-training (docs/TRAINING.md, "The simulated recipe the fine-tune started from") ----
+# 1.1 The detector: `cpu` preset (softmax segmentation, metric votes, full heading, NMS'd training proposals) on
+#     the simulated training world, seed 0.
+run $BIN/fsd train --preset cpu --data sim --steps 5000 --batch-size 2 --num-frames 2000 --ckpt-every 200 --seed 0 \
+  --threads 1 --out "$RUNS/sim_detector"
+# 1.2 The stage-2 reversed-heading head on the frozen detector. The shipped head took a longer path that today's
+#     flags cannot express: trained on an earlier checkpoint of 1.1 and grafted onto the finished detector with a
+#     one-off script since removed; this is the plain route, with the same number of head steps.
+run env OMP_NUM_THREADS=2 $BIN/fsd train --init "$RUNS/sim_detector/model.pt" --stage2-direction \
+  --train-only correction.flip --steps 2500 --lr 2e-3 --ckpt-every 500 --seed 3 --threads 2 --out "$RUNS/sim_heading"
+# 1.3 Inference settings (foreground thresholds, links, caps, final score) chosen on 40 simulated validation frames
+#     and written into the checkpoint; the fine-tunes below carry them over.
+run $BIN/python benchmarks/tune_inference.py --checkpoint "$RUNS/sim_heading/model.pt" --frames 40 \
+  --write "$RUNS/sim_tuned.pt" --json "$RUNS/sim_tuned.json"
+# 1.4 Every weight fine-tuned jointly, the heading head included, with the encoder's flat attention groups cut per
+#     block of 8 x 8 windows.
+run $BIN/fsd train --init "$RUNS/sim_tuned.pt" --flat-block 8 --steps 4500 --lr 1e-3 --seed 7 --threads 1 \
+  --out "$RUNS/sim_fb8"
+#     A tuning run on these weights; its choice is not written (more false positives on real scans: docs/TRAINING.md).
+run $BIN/python benchmarks/tune_inference.py --checkpoint "$RUNS/sim_fb8/model.pt" --frames 40 \
   --json docs/metrics/fsd_tuning.json
-$BIN/python -c "import torch; c = torch.load('runs/cpu_v5_fb8/model.pt', weights_only=False); \
-c['config']['grouping']['fg_cap'] = 'voxel'; torch.save(c, 'fsd/weights/cpu.pt')"
-$BIN/python benchmarks/tune_flip_bias.py --checkpoint fsd/weights/cpu.pt --frames 40 --write fsd/weights/cpu.pt \
-  --json docs/metrics/fsd_flip_bias.json
-# 2b. Those were the weights of commit a6e7127 (the Table 5 ablation's stage 1, step 6). The shipped weights: a
-#     class-weighted fine-tune of them (pedestrian and cyclist points 3x in the segmentation loss), keeping their
-#     inference settings (docs/TRAINING.md).
-cp fsd/weights/cpu.pt runs/stage1.pt
-OMP_NUM_THREADS=1 $BIN/fsd train --init runs/stage1.pt --seg-class-weight 1,1,1,3,3 --steps 4000 --lr 5e-4 --seed 23 \
-  --threads 1 --out runs/cpu_v10_pedw
-$BIN/python -c "import torch; a = torch.load('runs/stage1.pt', weights_only=False); \
-c = torch.load('runs/cpu_v10_pedw/model.pt', weights_only=False); c['inference_tuned'] = a['inference_tuned']; \
-torch.save(c, 'fsd/weights/cpu.pt')"
+#     Not expressible with today's flags: the shipped weights also switched on the per-voxel foreground cap here
+#     (GroupingConfig.fg_cap = "voxel", an edit of the checkpoint's config); this recipe keeps the preset's cap.
+# 1.5 The per-class flip bias of the reversed-heading head, chosen on 40 simulated validation frames.
+run $BIN/python benchmarks/tune_flip_bias.py --checkpoint "$RUNS/sim_fb8/model.pt" --frames 40 \
+  --write "$RUNS/sim_flip_bias.pt" --json docs/metrics/fsd_flip_bias.json
+# 1.6 Pedestrian and cyclist points weighted 3x in the segmentation loss: the end of stage 1.
+run $BIN/fsd train --init "$RUNS/sim_flip_bias.pt" --seg-class-weight 1,1,1,3,3 --steps 4000 --lr 5e-4 --seed 23 \
+  --threads 1 --out "$RUNS/sim_pedw"
+PRETRAINED=$RUNS/sim_pedw/model.pt
 
-# 2c. The shipped weights: a fine-tune of 2b's (the weights of commit edfe6d9) on simulated frames mixed with the
-#     Argoverse 1 log's first two thirds (40% of the frames; real pedestrians pasted into real scans), attention
-#     groups cut per window (flat_block 1), random x/y translation of std 3 m; the checkpoint and the reporting
-#     threshold chosen on the log's last third (av1-val), never on the fixture frames (docs/TRAINING.md).
-AV1=${FSD_REAL_DATA:?set FSD_REAL_DATA to the real-data folder (docs/ARCHITECTURE.md, "Real data")}/argoverse1
-git show edfe6d9:fsd/weights/cpu.pt > runs/cpu_edfe6d9.pt
-OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_edfe6d9.pt --flat-block 1 --data "sim+av1-train:$AV1" --real-share 0.4 \
-  --trans-xy 3 --seg-class-weight 1,1,1,3,3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 \
-  --keep-checkpoints --out runs/cpu_v13_real_win
-$BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win --data "av1-val:$AV1"
-CHOSEN=$($BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win --data "av1-val:$AV1" --print-path)
-REPORT=${REPORT:-0.5}  # the reporting threshold read off tune_real's table: at most 3 false positives per frame
-$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
-$BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --write fsd/weights/cpu.pt --pick shipped --report-thresh "$REPORT"
+# ---- Stage 2: the real-mix fine-tune (docs/TRAINING.md, "Real validation and the real-mix fine-tune") ----
+# 2.1 Simulated frames mixed with av1-train (40% of the frames; real pedestrians pasted into real scans),
+#     attention groups cut per window, random x/y translation of std 3 m; every 250 steps kept.
+run $BIN/fsd train --init "$PRETRAINED" --flat-block 1 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 \
+  --seg-class-weight 1,1,1,3,3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 --keep-checkpoints \
+  --out "$RUNS/real_mix"
+# 2.2 The checkpoint: the best mean of vehicle and pedestrian AP on av1-val (never the fixtures or the test split).
+run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/real_mix" --data "av1-val:$AV1"
+pick CHOSEN "$RUNS/real_mix/step_CHOSEN.pt" \
+  $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/real_mix" --data "av1-val:$AV1" --print-path
+# 2.3 The grouping and the reporting threshold on av1-val: REPORT is the lowest score of the table whose false
+#     positives per frame stay under half the budget of 3; the shipped file is written with it.
+run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --data "av1-val:$AV1" --only "shipped,local k8" \
+  --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
+run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --data "av1-val:$AV1" --write fsd/weights/cpu.pt \
+  --pick shipped --report-thresh "$REPORT"
 
-# 2d. Evaluated, not shipped (docs/TRAINING.md): the simulator at the sensors' native resolution (SimConfig.native:
-#     no ray cap, rays to 120 m, objects to 80 m, street clutter, the twin VLP-32C style) mixed with the AV1 training
-#     sweeps (30%), fine-tuned from 2c's weights and chosen on av1-val; its best checkpoint (step 2500) stayed below
-#     the shipped weights' av1-val objective, so nothing is written to fsd/weights.
-cp fsd/weights/cpu.pt runs/cpu_v13.pt
-OMP_NUM_THREADS=1 $BIN/fsd train --init runs/cpu_v13.pt --sim native --data "sim+av1-train:$AV1" --real-share 0.3 \
-  --trans-xy 3 --steps 3000 --lr 3e-4 --seed 41 --threads 1 --ckpt-every 250 --keep-checkpoints --out runs/cpu_v14_native
-$BIN/python benchmarks/choose_checkpoint.py --run runs/cpu_v14_native --data "av1-val:$AV1"
-$BIN/python benchmarks/real_frames.py --checkpoint runs/cpu_v14_native/step_002500.pt --score 0.5
-$BIN/fsd eval --checkpoint runs/cpu_v14_native/step_002500.pt --precision fp32 --data sim:test --frames 200
-# 2e. The dense counterpart on 2c's real mix (`--init` keeps its grid and range; docs/TRAINING.md).
-OMP_NUM_THREADS=1 $BIN/fsd train --init benchmarks/weights/dense_cpu.pt --data "sim+av1-train:$AV1" --real-share 0.4 \
-  --trans-xy 3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 --keep-checkpoints --out runs/dense_v13_real
-$BIN/python benchmarks/choose_checkpoint.py --run runs/dense_v13_real --data "av1-val:$AV1"
+# ---- The dense counterpart, the comparison in the tables below (same budget and seed as 1.1) ----
+run env OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2 --steps 5000 \
+  --batch-size 2 --num-frames 2000 --seed 0 --threads 2 --out "$RUNS/dense"
+run cp "$RUNS/dense/model.pt" benchmarks/weights/dense_cpu.pt
 
-# 3. Evaluation on the simulated test split (200 frames), the inference-time no-correction ablation, real frames.
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
+# ---- Evaluation (docs/TRAINING.md) ----
+# The simulated test split (200 frames, fp32), stage 1 beside it (the file of the weights of edfe6d9, the shipped
+# history's stage 1), the 8-frame smoke file tests/test_shipped_metrics.py pins, the inference-time no-correction
+# ablation and the dense counterpart.
+run $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 200 \
   --json docs/metrics/fsd_sim_test.json
-$BIN/fsd eval --checkpoint runs/cpu_edfe6d9.pt --precision fp32 --data sim:test --frames 200 \
+run $BIN/fsd eval --checkpoint "$PRETRAINED" --precision fp32 --data sim:test --frames 200 \
   --json docs/metrics/fsd_sim_test_edfe6d9_fp32.json
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 8 \
+run $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --precision fp32 --data sim:test --frames 8 \
   --json docs/metrics/fsd_sim_test_smoke.json
-$BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
+run $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test --frames 200 \
   --json docs/metrics/fsd_nogc_sim_test.json
-$BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 --json docs/metrics/dense_sim_test.json
-$BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt,benchmarks/weights/dense_cpu.pt \
-  --json docs/metrics/real_frames.json
-$BIN/python benchmarks/sim_vs_real.py --checkpoint fsd/weights/cpu.pt --json docs/metrics/sim_vs_real.json
-$BIN/python benchmarks/isa_spread.py --frames 40 --json docs/metrics/isa_spread_fp32.json
-$BIN/python benchmarks/isa_spread.py --frames 40 --precision bf16 --settings native,avx2 --threads 2 \
+run $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 \
+  --json docs/metrics/dense_sim_test.json
+# Every real set, side by side; simulated against real statistics; steadiness under small input changes.
+run $BIN/python benchmarks/real_frames.py --checkpoint "fsd/weights/cpu.pt,$PRETRAINED,benchmarks/weights/dense_cpu.pt" \
+  --real-data "$REAL" --json docs/metrics/real_frames.json
+run $BIN/python benchmarks/sim_vs_real.py --checkpoint fsd/weights/cpu.pt --real-data "$REAL" \
+  --json docs/metrics/sim_vs_real.json
+run $BIN/python benchmarks/stability.py --checkpoint fsd/weights/cpu.pt --rigid --threads 1 --real-data "$REAL"
+run $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
+# The same metrics across CPU kernels and thread counts (docs/BENCHMARKS.md).
+run $BIN/python benchmarks/isa_spread.py --frames 40 --json docs/metrics/isa_spread_fp32.json
+run $BIN/python benchmarks/isa_spread.py --frames 40 --precision bf16 --settings native,avx2 --threads 2 \
   --json docs/metrics/isa_spread_bf16.json
-$BIN/python benchmarks/stability.py
-$BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
 
-# 4. Latency (whole model and per stage), trained weights and worst case at the caps, and the paper preset.
-$BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --runs 10 --json docs/metrics/latency_cpu.json
-$BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --saturate --runs 5 --json docs/metrics/latency_cpu_caps.json
-$BIN/fsd bench latency --preset paper --saturate --runs 3 --json docs/metrics/latency_paper_caps.json
-
-$BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --precision fp32 --runs 10 --json docs/metrics/latency_cpu_fp32.json
-OMP_NUM_THREADS=1 $BIN/python benchmarks/compile_stages.py --threads 1 --stages correction,sir,encoder \
+# ---- Benchmarks (docs/BENCHMARKS.md) ----
+# Latency, whole model and per stage: the AV2 sweep of the real-data folder, the worst case at the caps, the paper
+# preset; torch.compile per stage; this checkout's detector against that of commit edfe6d9, in alternating processes.
+run $BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --runs 10 --json docs/metrics/latency_cpu.json
+run $BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --saturate --runs 5 --json docs/metrics/latency_cpu_caps.json
+run $BIN/fsd bench latency --preset paper --saturate --runs 3 --json docs/metrics/latency_paper_caps.json
+run $BIN/fsd bench latency --checkpoint fsd/weights/cpu.pt --precision fp32 --runs 10 \
+  --json docs/metrics/latency_cpu_fp32.json
+run $BIN/python benchmarks/compile_stages.py --threads 1 --stages correction,sir,encoder \
   --json docs/metrics/compile_stages.json
-bash benchmarks/paired_latency.sh 9a5db00 3 2 runs/paired_9a5db00
-$BIN/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json docs/metrics/batch_cpu.json
+run bash benchmarks/paired_latency.sh edfe6d9 3 2 "$RUNS/paired_edfe6d9"
+# A batch of 4 clouds against 4 calls; FSD against the dense counterpart across ranges (cost only).
+run $BIN/python benchmarks/bench_batch.py --threads 2 --rounds 7 --json docs/metrics/batch_cpu.json
+run $BIN/fsd bench range --fsd fsd/weights/cpu.pt --json docs/metrics/range.json --png docs/range_scaling.png
+# Paper Table 5: each variant's recognition stage trained 2000 steps on the shared stage 1 of 1.5's weights.
+run env STAGE1="$RUNS/sim_flip_bias.pt" STEPS=2000 bash benchmarks/ablation.sh
 
-# 5. Range scaling, FSD (trained weights) vs the dense counterpart (cost only), one process.
-$BIN/fsd bench range --fsd fsd/weights/cpu.pt --json docs/metrics/range.json --png docs/range_scaling.png
-
-# 6. Paper Table 5 ablation, every variant's recognition stage trained 2000 steps on the shared stage 1 of step 2b's
-#    starting weights (benchmarks/ablation.sh; STAGE1 unset: the older from-scratch protocol with the dense model).
-STAGE1=runs/stage1.pt STEPS=2000 bash benchmarks/ablation.sh
+# ---- Optional side studies (STUDIES=1; docs/TRAINING.md, "The native-resolution fine-tune"): evaluated, not shipped
+if [ "$STUDIES" = 1 ]; then
+  # S.1 The simulator at the sensors' native resolution mixed with av1-train (30%), from the shipped weights.
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim native --data "sim+av1-train:$AV1" --real-share 0.3 --trans-xy 3 \
+    --steps 3000 --lr 3e-4 --seed 41 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_native"
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native" --data "av1-val:$AV1"
+  pick NATIVE "$RUNS/study_native/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native" --data "av1-val:$AV1" --print-path
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$NATIVE" --score 0.5 --real-data "$REAL"
+  run $BIN/fsd eval --checkpoint "$NATIVE" --precision fp32 --data sim:test --frames 200
+  # S.2 The dense counterpart on stage 2's real mix (`--init` keeps its grid and range), and both models on every
+  #     real set at the same step of the same recipe.
+  run $BIN/fsd train --init benchmarks/weights/dense_cpu.pt --data "sim+av1-train:$AV1" --real-share 0.4 \
+    --trans-xy 3 --steps 3000 --lr 5e-4 --seed 31 --threads 1 --ckpt-every 250 --keep-checkpoints \
+    --out "$RUNS/study_dense_real"
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_dense_real" --data "av1-val:$AV1"
+  run $BIN/python benchmarks/real_frames.py \
+    --checkpoint "$RUNS/study_dense_real/step_002000.pt,$RUNS/real_mix/step_002000.pt" --real-data "$REAL" \
+    --json docs/metrics/real_frames_dense_vs_fsd_step2000.json
+fi
