@@ -117,20 +117,15 @@ class FSD(nn.Module):
 
     def forward_stages(self, batch: PointBatch, targets: Targets | None = None) -> StageOutputs:
         """The whole pipeline, returning every stage's output (Fig. 3): each stage assembles its own input
-        and returns its losses; this method only wires them."""
+        and returns (its result, its losses); this method only wires them, and _finish ends every variant
+        alike."""
         cfg = self.cfg
         timer = StageTimer(batch.profile, batch.points.device)
-        losses: dict[str, Tensor] | None = {} if targets is not None else None
         pts, stats = self._encode(batch, timer)
         if cfg.variant == "plain":
             stage1, plain_losses = self._plain(pts, targets)
             timer.mark("heads")
-            if losses is not None:
-                losses.update(plain_losses)
-            dets = self._final_nms(stage1)
-            timer.mark("nms")
-            stats.update(timer.times)
-            return StageOutputs(None, None, stage1, None, None, dets, losses, stats)
+            return self._finish(timer, stats, targets, stage1, (plain_losses,))
 
         pts, seg_losses = self._segment(pts, targets)
         timer.mark("heads")
@@ -143,25 +138,50 @@ class FSD(nn.Module):
         timer.mark("grouping")
         stage1, group_losses = self._recognise(pts, groups, targets)
         timer.mark("sir")
-        if losses is not None:
-            losses.update(seg_losses)
-            losses.update(group_losses)
         if cfg.variant in ("agg", "nogc"):
-            dets = self._final_nms(stage1)
-            timer.mark("nms")
-            stats.update(timer.times)
-            return StageOutputs(pts, groups, stage1, None, None, dets, losses, stats)
+            return self._finish(
+                timer, stats, targets, stage1, (seg_losses, group_losses), points=pts, groups=groups
+            )
 
         rois = self._select_proposals(stage1, targets)
         stats["proposals"] = float(len(rois.boxes))
         refined, rank_scores, corr_losses = self._correct(pts, rois, targets)
         timer.mark("correction")
-        if losses is not None:
-            losses.update(corr_losses)
-        dets = self._final_nms(refined, rank_scores=rank_scores)
+        return self._finish(
+            timer,
+            stats,
+            targets,
+            stage1,
+            (seg_losses, group_losses, corr_losses),
+            points=pts,
+            groups=groups,
+            rois=rois,
+            refined=refined,
+            rank_scores=rank_scores,
+        )
+
+    def _finish(
+        self,
+        timer: StageTimer,
+        stats: dict[str, float],
+        targets: Targets | None,
+        stage1: BoxPredictions,
+        stage_losses: tuple[dict[str, Tensor], ...],
+        *,
+        points: PointStage | None = None,
+        groups: Groups | None = None,
+        rois: BoxPredictions | None = None,
+        refined: BoxPredictions | None = None,
+        rank_scores: Tensor | None = None,
+    ) -> StageOutputs:
+        """The tail every variant shares: the final NMS over the last stage's boxes (refined, else stage1;
+        ranked by rank_scores, else their scores), the stage times into stats, the stages' losses in stage
+        order as one dict (None without targets), and the bundle of every stage's output."""
+        dets = self._final_nms(stage1 if refined is None else refined, rank_scores=rank_scores)
         timer.mark("nms")
         stats.update(timer.times)
-        return StageOutputs(pts, groups, stage1, rois, refined, dets, losses, stats)
+        losses = None if targets is None else {k: v for part in stage_losses for k, v in part.items()}
+        return StageOutputs(points, groups, stage1, rois, refined, dets, losses, stats)
 
     # ------------------------------------------------------------------------------------------------
     def _encode(self, batch: PointBatch, timer: StageTimer) -> tuple[PointStage, dict[str, float]]:
