@@ -23,8 +23,10 @@ import torch
 
 
 def candidates(base) -> dict[str, dict]:
-    """name -> grouping overrides (key "flat_block": the encoder's). "local": a fixed points-per-voxel cap and
-    no binding frame caps; "window": attention groups cut per window (encoder.flat_block 1)."""
+    """name -> grouping overrides (key "flat_block": the encoder's; key "final_score": InferenceConfig's). "local": a
+    fixed points-per-voxel cap and no binding frame caps; "window": attention groups cut per window
+    (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x predicted IoU) instead of the IoU
+    branch alone."""
     g = base.grouping
     local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
     official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
@@ -37,6 +39,8 @@ def candidates(base) -> dict[str, dict]:
         "local k8 thr x1.1": {**local, "score_thresh": tuple(min(0.95, t * 1.1) for t in g.score_thresh)},
         "window": {"flat_block": 1},
         "window local k8": {**local, "flat_block": 1},
+        "product": {"final_score": "product"},
+        "product local k8": {**local, "final_score": "product"},
     }
 
 
@@ -46,6 +50,8 @@ def with_settings(base, settings: dict):
     cfg = base
     if "flat_block" in settings:
         cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=settings.pop("flat_block")))
+    if "final_score" in settings:
+        cfg = replace(cfg, test=replace(cfg.test, final_score=settings.pop("final_score")))
     return replace(cfg, grouping=replace(cfg.grouping, **settings))
 
 
@@ -68,6 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", default="0.3,0.4,0.5", help="comma list of reporting scores to count FPs at")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--no-stability", action="store_true")
+    ap.add_argument(
+        "--stability-at",
+        type=float,
+        default=None,
+        help="score of the stability block (default: the first --report)",
+    )
     ap.add_argument("--json", default=None)
     ap.add_argument("--write", default=None, help="save the checkpoint with --pick's settings here")
     ap.add_argument("--pick", default=None, help="candidate written by --write")
@@ -115,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         ms = (time.perf_counter() - t0) * 1000 / max(1, len(frames))
         real = {r: evaluate_real(preds, frames, detector.class_names, r) for r in reports}
         first = real[reports[0]]
-        stab = {} if args.no_stability else stability(detector.predict, frames, preds, reports[0])
+        at = reports[0] if args.stability_at is None else args.stability_at
+        stab = {} if args.no_stability else stability(detector.predict, frames, preds, at)
         row = {
             "candidate": name,
             "settings": cands[name],

@@ -78,3 +78,20 @@ def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_
         choose(["--run", str(tmp_path), "--data", "av1-val:x", "--max-fp", "0.5"])
     with pytest.raises(SystemExit, match="real validation"):
         choose(["--run", str(tmp_path), "--data", "sim:val"])
+
+
+def test_tune_real_candidates_override_what_they_name():
+    """tune_real's candidates: grouping keys go to the grouping, flat_block to the encoder, final_score to the
+    inference config; the base config is left as it was."""
+    from benchmarks.tune_real import candidates, with_settings
+    from fsd.config import PRESETS
+
+    base = PRESETS["cpu"]
+    cands = candidates(base)
+    product = with_settings(base, cands["product"])
+    assert product.test.final_score == "product" and base.test.final_score == "iou"
+    assert product.grouping == base.grouping and product.encoder == base.encoder
+    local = with_settings(base, cands["product local k8"])
+    assert local.test.final_score == "product" and local.grouping.fg_voxel_k == 8
+    assert with_settings(base, cands["window"]).encoder.flat_block == 1
+    assert cands["product"] == {"final_score": "product"}  # with_settings copies: the candidate is untouched
