@@ -5,6 +5,8 @@ cached beside each checkpoint as step_NNNNNN_<split kind>.json), prints one row 
 class group, false positives per frame at the checkpoint's reporting threshold) and the chosen one: the
 highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out) among the
 checkpoints whose false positives per frame stay within --max-fp (decide it before the run; default: no limit).
+--extra adds other checkpoints to the table and the choice, e.g. the run's average of its last kept
+checkpoints (benchmarks/average_checkpoints.py).
 
     .venv/bin/python benchmarks/choose_checkpoint.py --run runs/cpu_v13_real_win \
         [--data av1-val:DIR] [--print-path]
@@ -40,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--print-path", action="store_true", help="print only the chosen checkpoint's path")
     p.add_argument(
+        "--extra", default="", help="comma list of further checkpoints to evaluate and choose from"
+    )
+    p.add_argument(
         "--max-fp",
         type=float,
         default=None,
@@ -51,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
     kind = args.data.partition(":")[0]
-    ckpts = sorted(Path(args.run).glob("step_*.pt"))
+    ckpts = sorted(Path(args.run).glob("step_*.pt")) + [Path(c) for c in args.extra.split(",") if c]
     if not ckpts:
         raise SystemExit(f"{args.run}: no step_*.pt (train with --keep-checkpoints)")
     rows = []

@@ -76,6 +76,14 @@ def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_
     assert capsys.readouterr().out.strip().endswith("step_000003.pt")  # step 2 has too many false positives
     with pytest.raises(SystemExit, match="at most 0.5 false positives"):
         choose(["--run", str(tmp_path), "--data", "av1-val:x", "--max-fp", "0.5"])
+    extra = (
+        tmp_path / "other" / "avg.pt"
+    )  # --extra: a checkpoint outside the run's step_*.pt joins the choice
+    extra.parent.mkdir()
+    extra.write_bytes(b"")
+    extra.with_name("avg_av1-val.json").write_text(json.dumps(real(0.95, 0.6, 1.0)))
+    assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--extra", str(extra)]) == 0
+    assert capsys.readouterr().out.strip().endswith("avg.pt")
     with pytest.raises(SystemExit, match="real validation"):
         choose(["--run", str(tmp_path), "--data", "sim:val"])
 
@@ -95,3 +103,23 @@ def test_tune_real_candidates_override_what_they_name():
     assert local.test.final_score == "product" and local.grouping.fg_voxel_k == 8
     assert with_settings(base, cands["window"]).encoder.flat_block == 1
     assert cands["product"] == {"final_score": "product"}  # with_settings copies: the candidate is untouched
+
+
+def test_average_checkpoints_means_float_tensors_and_keeps_the_newest_rest(tmp_path):
+    import torch
+
+    from benchmarks.average_checkpoints import average_state
+    from benchmarks.average_checkpoints import main as average
+
+    for step, w in ((250, 1.0), (500, 2.0), (750, 6.0)):
+        state = {"w": torch.full((2, 2), w), "bn.num_batches_tracked": torch.tensor(step)}
+        torch.save({"model": state, "config": {"step": step}, "step": step}, tmp_path / f"step_{step:06d}.pt")
+    assert average(["--run", str(tmp_path), "--last", "2", "--out", str(tmp_path / "avg.pt")]) == 0
+    out = torch.load(tmp_path / "avg.pt", weights_only=False)
+    assert torch.equal(out["model"]["w"], torch.full((2, 2), 4.0))  # mean of steps 500 and 750
+    assert int(out["model"]["bn.num_batches_tracked"]) == 750 and out["config"] == {"step": 750}
+    assert out["averaged_from"] == ["step_000500.pt", "step_000750.pt"]
+    with pytest.raises(SystemExit, match="fewer than --last 4"):
+        average(["--run", str(tmp_path), "--last", "4", "--out", str(tmp_path / "x.pt")])
+    with pytest.raises(ValueError, match="different architectures"):
+        average_state([{"w": torch.zeros(2)}, {"v": torch.zeros(2)}])
