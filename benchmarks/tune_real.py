@@ -23,7 +23,7 @@ import torch
 
 
 def candidates(base) -> dict[str, dict]:
-    """name -> grouping overrides (key "flat_block": the encoder's; key "final_score": InferenceConfig's). "local": a
+    """name -> grouping overrides (key "flat_block": the encoder's; keys "final_score", "nms_iou": InferenceConfig's). "local": a
     fixed points-per-voxel cap and no binding frame caps; "window": attention groups cut per window
     (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x predicted IoU) instead of the IoU
     branch alone."""
@@ -41,6 +41,11 @@ def candidates(base) -> dict[str, dict]:
         "window local k8": {**local, "flat_block": 1},
         "product": {"final_score": "product"},
         "product local k8": {**local, "final_score": "product"},
+        "product link x1.3": {"final_score": "product", "link_dist": tuple(d * 1.3 for d in g.link_dist)},
+        "product link x0.8": {"final_score": "product", "link_dist": tuple(d * 0.8 for d in g.link_dist)},
+        "product votes>=1": {"final_score": "product", "min_votes_per_cell": 1},
+        "product nms 0.1": {"final_score": "product", "nms_iou": 0.1},
+        "product nms 0.4": {"final_score": "product", "nms_iou": 0.4},
     }
 
 
@@ -50,8 +55,9 @@ def with_settings(base, settings: dict):
     cfg = base
     if "flat_block" in settings:
         cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=settings.pop("flat_block")))
-    if "final_score" in settings:
-        cfg = replace(cfg, test=replace(cfg.test, final_score=settings.pop("final_score")))
+    test_keys = {k: settings.pop(k) for k in ("final_score", "nms_iou") if k in settings}
+    if test_keys:
+        cfg = replace(cfg, test=replace(cfg.test, **test_keys))
     return replace(cfg, grouping=replace(cfg.grouping, **settings))
 
 
