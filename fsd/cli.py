@@ -115,6 +115,20 @@ def build_parser() -> argparse.ArgumentParser:
         "walls, bins, cabinets, pillars; SimConfig.street_clutter; 0: off, 1: the trained amount; default: the "
         "--sim world's own, 0 for training and 1 for native; with mixed, each world keeps its own)",
     )
+    tr.add_argument(
+        "--consistency",
+        type=float,
+        default=None,
+        help="weight of the shift-consistency loss (LossConfig.consistency): every second sample of a batch is "
+        "the one before it moved a few cm in x/y, and each point's class probabilities and vote must not change "
+        "(FSD only; default: the preset's or the --init checkpoint's, 0: off)",
+    )
+    tr.add_argument(
+        "--pair-shift",
+        type=float,
+        default=0.2,
+        help="with --consistency: the pair's shift, U(-this, this) metres in x and in y (default 0.2)",
+    )
     tr.add_argument("--device", default="cpu", help=DEVICE_HELP)
     tr.add_argument("--out", required=True, help="run directory (checkpoints, log.csv)")
 

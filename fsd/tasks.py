@@ -86,6 +86,20 @@ def run_train(args):
         getattr(args, "flat_block", None),
         getattr(args, "seg_class_weight", None),
     )
+    consistency = getattr(args, "consistency", None)
+    if consistency is not None:
+        if consistency < 0:
+            raise SystemExit(f"--consistency {consistency}: must be >= 0")
+        if variant == "dense":
+            raise SystemExit(
+                "--consistency: the shift-consistency loss is FSD's (per-point scores and votes)"
+            )
+        cfg = replace(cfg, loss=replace(cfg.loss, consistency=consistency))
+    pair_shift = getattr(args, "pair_shift", 0.2)
+    if pair_shift <= 0:
+        raise SystemExit(f"--pair-shift {pair_shift}: must be > 0")
+    if cfg.loss.consistency > 0 and args.batch_size % 2:
+        raise SystemExit(f"--consistency trains on pairs: --batch-size {args.batch_size} must be even")
     tilt_deg = getattr(args, "tilt_deg", 0.0) or 0.0
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
@@ -112,6 +126,7 @@ def run_train(args):
         train_only=getattr(args, "train_only", None),
         init_modules=getattr(args, "init_modules", None),
         keep_checkpoints=getattr(args, "keep_checkpoints", False),
+        pair_shift=pair_shift,
         extra={
             "preset": args.preset,
             "variant": variant or cfg.variant,

@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import cast
 
@@ -57,11 +57,26 @@ class TrainConfig:
     init_modules: str | None = None
     # also write step_NNNNNN.pt (weights only, loadable by fsd eval) at every checkpoint
     keep_checkpoints: bool = False
+    # with cfg.loss.consistency > 0: every second sample is the one before it moved by U(-pair_shift, pair_shift)
+    # metres in x and in y (boxes with it), for the shift-consistency loss (LossConfig.consistency)
+    pair_shift: float = 0.2
     extra: dict = field(default_factory=dict)
 
 
-def frames_to_batch(frames: Sequence[Frame], cfg: FSDConfig, device, step: int, min_points: int):
-    """Collate frames into (PointBatch, Targets) on device."""
+def shifted_copy(frame: Frame, rng: np.random.Generator, max_shift: float) -> Frame:
+    """frame moved by U(-max_shift, max_shift) metres in x and in y, its boxes with it (a shift-consistency pair)."""
+    d = rng.uniform(-max_shift, max_shift, size=2).astype(np.float32)
+    points = np.array(frame.points, np.float32, copy=True)
+    points[:, :2] += d
+    boxes = np.array(frame.boxes, np.float32, copy=True).reshape(-1, 7)
+    boxes[:, :2] += d
+    return replace(frame, points=points, boxes=boxes)
+
+
+def frames_to_batch(
+    frames: Sequence[Frame], cfg: FSDConfig, device, step: int, min_points: int, pairs: bool = False
+):
+    """Collate frames into (PointBatch, Targets) on device (pairs: Targets.pairs, see shifted_copy)."""
     pts, idx, boxes, labels, bb = [], [], [], [], []
     for i, f in enumerate(frames):
         p = np.asarray(f.points, np.float32)
@@ -77,7 +92,7 @@ def frames_to_batch(frames: Sequence[Frame], cfg: FSDConfig, device, step: int, 
         bb.append(np.full(int(keep.sum()), i, np.int64))
     t = lambda a: torch.from_numpy(np.concatenate(a)).to(device)  # noqa: E731
     batch = PointBatch(t(pts), t(idx), len(frames))
-    targets = Targets(t(boxes).reshape(-1, 7), t(labels), t(bb), step=step)
+    targets = Targets(t(boxes).reshape(-1, 7), t(labels), t(bb), step=step, pairs=pairs)
     return batch, targets
 
 
@@ -239,15 +254,26 @@ def train(
     net.train()
     if tcfg.train_only:
         set_frozen_eval(model, tcfg.train_only)
+    pairs = getattr(getattr(cfg, "loss", None), "consistency", 0.0) > 0
+    if pairs and tcfg.batch_size % 2:
+        raise ValueError(
+            f"the shift-consistency loss trains on pairs: batch_size {tcfg.batch_size} must be even"
+        )
+    per_rank = tcfg.batch_size // 2 if pairs else tcfg.batch_size  # source frames per rank and step
     t_start = time.time()
     step = start
     for step in range(start + 1, tcfg.steps + 1):
-        frames = []
+        frames: list[Frame] = []
         for j in range(tcfg.batch_size):
-            slot = (step - 1) * tcfg.batch_size * world + rank * tcfg.batch_size + j
             rng = np.random.default_rng([tcfg.seed, step, rank, j])
+            if pairs and j % 2:  # the second of a pair: the sample before it, moved
+                frames.append(shifted_copy(frames[-1], rng, tcfg.pair_shift))
+                continue
+            slot = (step - 1) * per_rank * world + rank * per_rank + (j // 2 if pairs else j)
             frames.append(frame_source(slot % tcfg.num_frames, rng))
-        batch, targets = frames_to_batch(frames, cfg, device, step + tcfg.step_offset, tcfg.min_box_points)
+        batch, targets = frames_to_batch(
+            frames, cfg, device, step + tcfg.step_offset, tcfg.min_box_points, pairs=pairs
+        )
         with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
             output = net(batch, targets)
         loss = cast(torch.Tensor, sum(output.losses.values()))

@@ -92,6 +92,22 @@ FSD_CASES = [
     (["train", "--preset", "huge", "--out", "{tmp}"], "fsd train", "--preset 'huge': no such preset"),
     (["train", "--init", "{garbage}", "--out", "{tmp}"], "fsd train", "not a torch checkpoint file"),
     (["train", "--steps", "many", "--out", "{tmp}"], "fsd train", "invalid int value: 'many'"),
+    (
+        ["train", "--preset", "tiny", "--consistency", "1", "--batch-size", "3", "--out", "{tmp}"],
+        "fsd train",
+        "--batch-size 3 must be even",
+    ),
+    (["train", "--preset", "tiny", "--consistency", "-1", "--out", "{tmp}"], "fsd train", "must be >= 0"),
+    (
+        ["train", "--preset", "tiny", "--variant", "dense", "--consistency", "1", "--out", "{tmp}"],
+        "fsd train",
+        "the shift-consistency loss is FSD's",
+    ),
+    (
+        ["train", "--sim", "mixed", "--pair-shift", "0", "--out", "{tmp}"],
+        "fsd train",
+        "--pair-shift 0.0: must be > 0",
+    ),
     (["bench", "latency", "--input", "{garbage}"], "fsd bench latency", "garbage.npy"),
     (["bench", "range", "--ranges", "far", "--json", "{tmp}/r.json"], "fsd bench range", "'far'"),
     (["frobnicate"], "fsd", "invalid choice: 'frobnicate'"),

@@ -22,7 +22,13 @@ from fsd.model.box_head import BoxHead, decode_box
 from fsd.model.group_correction import GroupCorrection, decode_residual
 from fsd.model.grouping import group_points
 from fsd.model.layers import LinNormAct
-from fsd.model.losses import box_losses, correction_losses, segmentation_losses, zero_loss
+from fsd.model.losses import (
+    box_losses,
+    correction_losses,
+    segmentation_losses,
+    shift_consistency_loss,
+    zero_loss,
+)
 from fsd.model.seg_vote_head import SegVoteHead, decode_vote
 from fsd.model.sir import SIR, Part
 from fsd.model.sst import SparseWindowEncoder
@@ -243,7 +249,12 @@ class FSD(nn.Module):
             return pts, {}
         xyz = pts.points[:, :3]
         point_box = first_containing_box(xyz, pts.batch_idx, targets)  # [N]
-        return pts, segmentation_losses(self.cfg, seg_logits, vote_codes, xyz, point_box, targets)
+        losses = segmentation_losses(self.cfg, seg_logits, vote_codes, xyz, point_box, targets)
+        if targets.pairs and self.cfg.loss.consistency > 0:
+            losses["loss_consist"] = self.cfg.loss.consistency * shift_consistency_loss(
+                seg_logits, vote_codes, pts.batch_idx, self.seg_head.softmax
+            )
+        return pts, losses
 
     def _recognise(
         self, pts: PointStage, groups: Groups, targets: Targets | None

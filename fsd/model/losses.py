@@ -53,6 +53,37 @@ def zero_loss(*tensors: Tensor) -> Tensor:
 REG_WEIGHTS = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.2)  # centre, size, sin/cos yaw (official RPN)
 
 
+def shift_consistency_loss(
+    seg_logits: Tensor, vote_codes: Tensor, batch_idx: Tensor, softmax: bool
+) -> Tensor:
+    """Shift consistency over pairs of samples (2k, 2k + 1) that are one cloud moved in x/y (Targets.pairs).
+
+    The cloud moved by a few cm must give each point the same class probabilities and the same vote (votes are
+    offsets, so a shift leaves them unchanged): mean over paired points of the squared difference of the
+    probabilities, plus the L1 difference of the vote codes weighted by the point's foreground probability
+    (background votes are not supervised). A pair whose two samples keep different point counts (a point
+    crossed the range's border) is left out. seg_logits [N, S], vote_codes [N, K, 3], batch_idx [N]."""
+    probs = seg_logits.float().softmax(dim=1) if softmax else seg_logits.float().sigmoid()  # [N, S]
+    counts = torch.bincount(batch_idx)
+    num_pairs = len(counts) // 2
+    a_rows, b_rows = [], []
+    starts = torch.cumsum(counts, 0) - counts
+    for k in range(num_pairs):
+        na, nb = int(counts[2 * k]), int(counts[2 * k + 1])
+        if na == nb and na > 0:
+            a0, b0 = int(starts[2 * k]), int(starts[2 * k + 1])
+            a_rows.append(torch.arange(a0, a0 + na, device=seg_logits.device))
+            b_rows.append(torch.arange(b0, b0 + nb, device=seg_logits.device))
+    if not a_rows:
+        return seg_logits.sum() * 0.0
+    ia, ib = torch.cat(a_rows), torch.cat(b_rows)
+    pa, pb = probs[ia], probs[ib]
+    sem = (pa - pb).pow(2).sum(dim=1).mean()
+    fg = (pa[:, :-1].sum(dim=1) if softmax else pa.max(dim=1).values).detach()  # [P]
+    vote = ((vote_codes[ia] - vote_codes[ib]).abs().sum(dim=(1, 2)) * fg).sum() / fg.sum().clamp_min(1.0)
+    return sem + vote
+
+
 def segmentation_losses(
     cfg: FSDConfig, seg_logits: Tensor, vote_codes: Tensor, xyz: Tensor, point_box: Tensor, targets: Targets
 ) -> dict[str, Tensor]:

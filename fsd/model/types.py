@@ -22,13 +22,15 @@ class PointBatch:
 class Targets:
     """Ground truth of a batch: boxes [M, 7], labels [M] int64 in [0, K), box_batch [M] int64.
 
-    step is the training iteration, which drives the foreground warm-up schedule.
+    step is the training iteration, which drives the foreground warm-up schedule. pairs: samples 2k and 2k + 1
+    are one cloud, the second moved in x/y (its boxes with it), for the shift-consistency loss.
     """
 
     boxes: Tensor
     labels: Tensor
     box_batch: Tensor
     step: int = 1 << 30
+    pairs: bool = False
 
 
 @dataclass(frozen=True)
