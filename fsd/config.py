@@ -165,8 +165,8 @@ class LossConfig:
     iou: float = 1.0
     dir: float = 0.2  # direction loss of the full heading (when SIRConfig.direction)
     # shift consistency (fsd train --consistency): on a pair of copies of one cloud, the second moved a few cm
-    # in x/y, the squared difference of each point's class probabilities plus the L1 difference of its vote
-    # codes weighted by its foreground probability; 0: off (the pairs are not built)
+    # in x/y, the squared difference of each point's class probabilities plus the L1 difference of each class's
+    # vote code weighted by the point's probability of that class; 0: off (the pairs are not built)
     consistency: float = 0.0
 
 

@@ -60,8 +60,8 @@ def shift_consistency_loss(
 
     The cloud moved by a few cm must give each point the same class probabilities and the same vote (votes are
     offsets, so a shift leaves them unchanged): mean over paired points of the squared difference of the
-    probabilities, plus the L1 difference of the vote codes weighted by the point's foreground probability
-    (background votes are not supervised). A pair whose two samples keep different point counts (a point
+    probabilities, plus the L1 difference of each class's vote code weighted by the point's probability of that
+    class (background points and the other classes' vote channels are not supervised). A pair whose two samples keep different point counts (a point
     crossed the range's border) is left out. seg_logits [N, S], vote_codes [N, K, 3], batch_idx [N]."""
     probs = seg_logits.float().softmax(dim=1) if softmax else seg_logits.float().sigmoid()  # [N, S]
     counts = torch.bincount(batch_idx)
@@ -79,8 +79,10 @@ def shift_consistency_loss(
     ia, ib = torch.cat(a_rows), torch.cat(b_rows)
     pa, pb = probs[ia], probs[ib]
     sem = (pa - pb).pow(2).sum(dim=1).mean()
-    fg = (pa[:, :-1].sum(dim=1) if softmax else pa.max(dim=1).values).detach()  # [P]
-    vote = ((vote_codes[ia] - vote_codes[ib]).abs().sum(dim=(1, 2)) * fg).sum() / fg.sum().clamp_min(1.0)
+    k = vote_codes.shape[1]
+    weight = pa[:, :k].detach()  # [P, K] each class's vote channel counts by the point's probability of it
+    vote_diff = (vote_codes[ia] - vote_codes[ib]).abs().sum(dim=2)  # [P, K]
+    vote = (vote_diff * weight).sum() / weight.sum().clamp_min(1.0)
     return sem + vote
 
 
