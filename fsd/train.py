@@ -63,6 +63,19 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)
 
 
+def shift_pair(
+    frame: Frame, rng: np.random.Generator, max_shift: float, pc_range: Sequence[float]
+) -> tuple[Frame, Frame]:
+    """(frame without the points within max_shift of the x/y range border, that cloud moved: shifted_copy).
+
+    Both halves of the pair then keep the same points, in the same order, inside the model's range."""
+    xy = np.asarray(frame.points)[:, :2]
+    lo = np.asarray(pc_range[:2], np.float32) + max_shift
+    hi = np.asarray(pc_range[3:5], np.float32) - max_shift
+    inner = replace(frame, points=np.asarray(frame.points)[((xy >= lo) & (xy < hi)).all(axis=1)])
+    return inner, shifted_copy(inner, rng, max_shift)
+
+
 def shifted_copy(frame: Frame, rng: np.random.Generator, max_shift: float) -> Frame:
     """frame moved by U(-max_shift, max_shift) metres in x and in y, its boxes with it (a shift-consistency pair)."""
     d = rng.uniform(-max_shift, max_shift, size=2).astype(np.float32)
@@ -267,7 +280,8 @@ def train(
         for j in range(tcfg.batch_size):
             rng = np.random.default_rng([tcfg.seed, step, rank, j])
             if pairs and j % 2:  # the second of a pair: the sample before it, moved
-                frames.append(shifted_copy(frames[-1], rng, tcfg.pair_shift))
+                frames[-1], moved = shift_pair(frames[-1], rng, tcfg.pair_shift, cfg.voxel.pc_range)
+                frames.append(moved)
                 continue
             slot = (step - 1) * per_rank * world + rank * per_rank + (j // 2 if pairs else j)
             frames.append(frame_source(slot % tcfg.num_frames, rng))

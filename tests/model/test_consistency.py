@@ -85,3 +85,13 @@ def test_training_with_consistency_logs_the_term_and_needs_an_even_batch(tmp_pat
     assert len(rows) == 2 and all(float(r.split(",")[col]) >= 0 for r in rows)
     with pytest.raises(ValueError, match="must be even"):
         train(cfg, source, tmp_path / "odd", replace(tcfg, batch_size=3), progress=False)
+
+
+def test_shift_pair_keeps_the_same_points_inside_the_range():
+    from fsd.train import shift_pair
+
+    pts = np.array([[0.0, 0.0, 0.0, 0.1], [9.95, 0.0, 0.0, 0.2], [-9.9, 5.0, 0.0, 0.3]], np.float32)
+    frame = Frame(points=pts, boxes=np.zeros((0, 7), np.float32), labels=np.zeros(0, np.int64))
+    inner, moved = shift_pair(frame, np.random.default_rng(0), 0.2, (-10.0, -10.0, -1.0, 10.0, 10.0, 5.0))
+    np.testing.assert_array_equal(inner.points, pts[[0]])  # the points within 0.2 m of the border are gone
+    assert len(moved.points) == 1 and np.all(np.abs(moved.points[0, :2]) <= 0.2)
