@@ -23,7 +23,8 @@ import torch
 
 
 def candidates(base) -> dict[str, dict]:
-    """name -> grouping overrides (key "flat_block": the encoder's; keys "final_score", "nms_iou": InferenceConfig's). "local": a
+    """name -> grouping overrides (key "flat_block": the encoder's; "z_clamp": VoxelConfig's; keys "final_score",
+    "nms_iou": InferenceConfig's). "local": a
     fixed points-per-voxel cap and no binding frame caps; "window": attention groups cut per window
     (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x predicted IoU) instead of the IoU
     branch alone."""
@@ -46,6 +47,8 @@ def candidates(base) -> dict[str, dict]:
         "product votes>=1": {"final_score": "product", "min_votes_per_cell": 1},
         "product nms 0.1": {"final_score": "product", "nms_iou": 0.1},
         "product nms 0.4": {"final_score": "product", "nms_iou": 0.4},
+        "zclamp": {"z_clamp": True},
+        "product zclamp": {"final_score": "product", "z_clamp": True},
     }
 
 
@@ -55,6 +58,8 @@ def with_settings(base, settings: dict):
     cfg = base
     if "flat_block" in settings:
         cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=settings.pop("flat_block")))
+    if "z_clamp" in settings:
+        cfg = replace(cfg, voxel=replace(cfg.voxel, z_clamp=settings.pop("z_clamp")))
     test_keys = {k: settings.pop(k) for k in ("final_score", "nms_iou") if k in settings}
     if test_keys:
         cfg = replace(cfg, test=replace(cfg.test, **test_keys))

@@ -22,6 +22,10 @@ class VoxelConfig:
     pc_range: tuple[float, float, float, float, float, float] = (-204.8, -204.8, -1.0, 204.8, 204.8, 5.0)
     vfe_channels: tuple[int, ...] = (64, 64)  # DynamicVFE point-MLP widths, each followed by max pooling
     norm: Literal["ln", "bn"] = "bn"  # BatchNorm as the official DynamicVFE (folded into the linear at test)
+    # points above or below pc_range's z bounds are moved onto them (kept) instead of dropped, so a cloud lifted
+    # by a centimetre keeps the same points (a hard z crop let tall structure in and out of the pillars there:
+    # docs/TRAINING.md); False: the hard crop the checkpoints before it were trained and tuned with
+    z_clamp: bool = False
 
 
 @dataclass(frozen=True)

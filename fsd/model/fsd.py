@@ -196,9 +196,13 @@ class FSD(nn.Module):
         Returns a PointStage whose head outputs are still empty (filled by _segment).
         """
         cfg = self.cfg
-        vox = voxelize(batch.points[:, :3], batch.batch_idx, cfg.voxel.voxel_size, cfg.voxel.pc_range)
+        raw = batch.points
+        if cfg.voxel.z_clamp:  # onto [z_min, z_max): no point enters or leaves the range through its z bounds
+            z_lo, z_hi = cfg.voxel.pc_range[2], cfg.voxel.pc_range[5]
+            raw = torch.cat([raw[:, :2], raw[:, 2:3].clamp(z_lo, z_hi - 1e-3), raw[:, 3:]], dim=1)
+        vox = voxelize(raw[:, :3], batch.batch_idx, cfg.voxel.voxel_size, cfg.voxel.pc_range)
         keep = vox.in_range_mask
-        points = batch.points[keep]  # [N, F]
+        points = raw[keep]  # [N, F]
         batch_idx = batch.batch_idx[keep]  # [N]
         p2v = vox.point_to_voxel[keep]  # [N]
         centers = voxel_centers(vox.voxel_coords, cfg.voxel.voxel_size, cfg.voxel.pc_range)  # [V, 3]

@@ -159,3 +159,34 @@ def test_flip_bias_turns_only_the_headings_of_its_class(small_frames):
     torch.testing.assert_close(turn[~cls0], torch.zeros_like(turn[~cls0]), atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="flip_bias"):
         replace(base, test=replace(base.test, flip_bias=(0.5,)))
+
+
+def test_z_clamp_keeps_points_that_cross_the_z_bounds():
+    """VoxelConfig.z_clamp: a cloud lifted 1 cm keeps every point (and the same voxels), where the hard z crop
+    drops the points that cross z_max; without it the old crop is unchanged."""
+    from dataclasses import replace
+
+    from fsd.model.types import PointBatch
+
+    torch.manual_seed(0)
+    z_lo, z_hi = TINY.voxel.pc_range[2], TINY.voxel.pc_range[5]
+    pts = torch.rand(400, 4) * torch.tensor([20.0, 20.0, 1.0, 1.0])
+    pts[:50, 2] = z_hi - 0.005  # tall structure just under the top of the range
+    pts[50:60, 2] = z_hi + 3.0  # and above it
+    pts[60:70, 2] = z_lo - 0.5  # below the bottom
+    lifted = pts.clone()
+    lifted[:, 2] += 0.01
+
+    def run(cfg, cloud):
+        model = FSD(cfg).eval()
+        with torch.no_grad():
+            return model.forward_stages(PointBatch(cloud, torch.zeros(len(cloud), dtype=torch.long), 1))
+
+    crop = TINY
+    clamp = replace(TINY, voxel=replace(TINY.voxel, z_clamp=True))
+    assert run(crop, pts).stats["points"] == 380  # the 20 points outside z are dropped
+    assert run(crop, lifted).stats["points"] == 330  # and the lift drops 50 more
+    a, b = run(clamp, pts), run(clamp, lifted)
+    assert a.stats["points"] == b.stats["points"] == 400
+    assert a.stats["voxels"] == b.stats["voxels"]
+    assert a.points is not None and float(a.points.points[:, 2].max()) < z_hi
