@@ -95,14 +95,14 @@ REAL = real_data_root() / "argoverse1"  # $FSD_REAL_DATA, which tests/conftest.p
 @pytest.mark.skipif(not REAL.is_dir(), reason="the real Argoverse 1 log is not beside the repository")
 def test_shipped_weights_on_real_validation_sweeps():
     """The shipped weights were chosen on av1-val (docs/TRAINING.md); on its first 4 sweeps (fp32) they gave
-    vehicle 0.906, pedestrian 0.705, 1.5 false positives per frame at their reporting score 0.5."""
+    vehicle 0.941, pedestrian 0.713, 1.5 false positives per frame at their reporting score 0.4."""
     import torch
 
     ckpt = torch.load(WEIGHTS, map_location="cpu", weights_only=False)
     assert ckpt["inference_tuned"]["real"]["split"].startswith("av1-val:")
     result, _ = run_eval(str(WEIGHTS), f"av1-val:{REAL}", 4, precision="fp32", stability=False)
     real = result["real"]
-    assert real["score_thresh"] == ckpt["config"]["test"]["report_thresh"] == 0.5
-    assert real["groups"]["vehicle"]["ap"] == pytest.approx(0.906, abs=0.01)
-    assert real["groups"]["pedestrian"]["ap"] == pytest.approx(0.705, abs=0.01)
+    assert real["score_thresh"] == ckpt["config"]["test"]["report_thresh"] == 0.4
+    assert real["groups"]["vehicle"]["ap"] == pytest.approx(0.941, abs=0.01)
+    assert real["groups"]["pedestrian"]["ap"] == pytest.approx(0.713, abs=0.01)
     assert real["fp_per_frame"] <= 2.0
