@@ -30,7 +30,7 @@ def objective(real: dict) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fsd.data.real_data import resolve_real_data
+    from fsd.data.real_data import default_av1_val
     from fsd.tasks import run_eval
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     if args.data is None:
-        args.data = f"av1-val:{resolve_real_data(None, '--data') / 'argoverse1'}"
+        args.data = default_av1_val()
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
     kind = args.data.partition(":")[0]

@@ -23,11 +23,10 @@ import torch
 
 
 def candidates(base) -> dict[str, dict]:
-    """name -> grouping overrides (key "flat_block": the encoder's; "z_clamp": VoxelConfig's; keys "final_score",
-    "nms_iou": InferenceConfig's). "local": a
-    fixed points-per-voxel cap and no binding frame caps; "window": attention groups cut per window
-    (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x predicted IoU) instead of the IoU
-    branch alone."""
+    """name -> grouping overrides (key "flat_block": the encoder's; "z_clamp": VoxelConfig's; "final_score" and
+    "nms_iou": InferenceConfig's). "local": a fixed points-per-voxel cap and no binding frame caps; "window":
+    attention groups cut per window (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x
+    predicted IoU) instead of the IoU branch alone; "zclamp": points beyond the z bounds moved onto them."""
     g = base.grouping
     local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
     official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
@@ -73,7 +72,7 @@ def apply(model, cfg) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fsd.data.real_data import resolve_real_data
+    from fsd.data.real_data import default_av1_val
     from fsd.data.sources import eval_frames
     from fsd.detector import load_detector
     from fsd.evaluate import evaluate_real, stability
@@ -99,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.data is None:
-        args.data = f"av1-val:{resolve_real_data(None, '--data') / 'argoverse1'}"
+        args.data = default_av1_val()
     if args.threads:
         torch.set_num_threads(args.threads)
     detector = load_detector(args.checkpoint)

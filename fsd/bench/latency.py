@@ -9,19 +9,16 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from fsd.data.real_data import first_av2_sweep
+from fsd.data.real_data import read_first_av2_sweep
 from fsd.ops.hardware import machine_info
 
 
 def default_cloud() -> tuple[np.ndarray, str]:
     """The first AV2 sweep of the real-data folder ($FSD_REAL_DATA) when there is one, else a simulated 200 m
     frame."""
-    sweep = first_av2_sweep()
-    if sweep is not None:
-        from fsd.data.av2 import read_av2_sweep
-
-        log = sweep.resolve().parents[2]
-        return read_av2_sweep(log, int(sweep.stem)).points, f"av2:{log.name}"
+    frame = read_first_av2_sweep()
+    if frame is not None:
+        return frame.points, f"av2:{frame.name.split('/')[1]}"  # frame.name: av2/<log>/<timestamp>
     from fsd.sim import SimConfig, simulate_frame
 
     return simulate_frame(2_000_000, SimConfig.benchmark()).points, "sim:benchmark:2000000"

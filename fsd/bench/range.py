@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from fsd.config import FSDConfig
-from fsd.data.real_data import first_av2_sweep
+from fsd.data.real_data import read_first_av2_sweep
 from fsd.model.dense import DENSE_PRESETS, DenseDetector, with_range
 from fsd.model.types import PointBatch
 from fsd.ops.hardware import cpu_capability, cpu_model
@@ -78,10 +78,7 @@ def load_inputs(
 
         frame = read_frame(path, fmt)
         out.append(BenchInput(str(path), "real", np.asarray(frame.points, np.float32)[:, :4]))
-    elif (sweep := first_av2_sweep()) is not None:
-        from fsd.data.av2 import read_av2_sweep
-
-        frame = read_av2_sweep(sweep.resolve().parents[2], int(sweep.stem))
+    elif (frame := read_first_av2_sweep()) is not None:
         out.append(BenchInput(frame.name, "real", np.asarray(frame.points, np.float32)[:, :4]))
     if sim_seeds:
         from fsd.sim import SimConfig, simulate_frame

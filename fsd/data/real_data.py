@@ -40,6 +40,12 @@ def resolve_real_data(given: str | Path | None, option: str) -> Path:
     return root
 
 
+def default_av1_val(option: str = "--data") -> str:
+    """The real validation split tools choose on when given none: ``av1-val:$FSD_REAL_DATA/argoverse1``
+    (SystemExit naming ``option`` when the variable is unset)."""
+    return f"av1-val:{resolve_real_data(None, option) / 'argoverse1'}"
+
+
 def real_data_files(pattern: str) -> list[Path]:
     """The files matching ``pattern`` (e.g. KITTI_SCANS) under $FSD_REAL_DATA, sorted; none when it is unset."""
     root = real_data_root()
@@ -51,3 +57,13 @@ def first_av2_sweep() -> Path | None:
     `fsd bench latency` and `fsd bench range` time when they are given no --input."""
     sweeps = real_data_files(AV2_SWEEPS)
     return sweeps[0] if sweeps else None
+
+
+def read_first_av2_sweep():
+    """first_av2_sweep() read with its labels (fsd.data.av2.read_av2_sweep: canonical frame), or None."""
+    sweep = first_av2_sweep()
+    if sweep is None:
+        return None
+    from fsd.data.av2 import read_av2_sweep
+
+    return read_av2_sweep(sweep.resolve().parents[2], int(sweep.stem))

@@ -199,7 +199,8 @@ class FSD(nn.Module):
         raw = batch.points
         if cfg.voxel.z_clamp:  # onto [z_min, z_max): no point enters or leaves the range through its z bounds
             z_lo, z_hi = cfg.voxel.pc_range[2], cfg.voxel.pc_range[5]
-            raw = torch.cat([raw[:, :2], raw[:, 2:3].clamp(z_lo, z_hi - 1e-3), raw[:, 3:]], dim=1)
+            raw = raw.clone()
+            raw[:, 2].clamp_(z_lo, z_hi - 1e-3)
         vox = voxelize(raw[:, :3], batch.batch_idx, cfg.voxel.voxel_size, cfg.voxel.pc_range)
         keep = vox.in_range_mask
         points = raw[keep]  # [N, F]

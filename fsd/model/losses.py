@@ -61,8 +61,9 @@ def shift_consistency_loss(
     The cloud moved by a few cm must give each point the same class probabilities and the same vote (votes are
     offsets, so a shift leaves them unchanged): mean over paired points of the squared difference of the
     probabilities, plus the L1 difference of each class's vote code weighted by the point's probability of that
-    class (background points and the other classes' vote channels are not supervised). A pair whose two samples keep different point counts (a point
-    crossed the range's border) is left out. seg_logits [N, S], vote_codes [N, K, 3], batch_idx [N]."""
+    class (background points and the other classes' vote channels are not supervised). A pair whose two samples
+    keep different point counts is left out (fsd.train.shift_pair makes them equal; this only guards other
+    callers). seg_logits [N, S], vote_codes [N, K, 3], batch_idx [N]."""
     probs = seg_logits.float().softmax(dim=1) if softmax else seg_logits.float().sigmoid()  # [N, S]
     counts = torch.bincount(batch_idx)
     num_pairs = len(counts) // 2
