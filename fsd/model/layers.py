@@ -54,7 +54,8 @@ def rows_of_concat(
     point_terms: list[tuple[Tensor, Tensor]] = []
     start = 0
     for x, ids in parts:
-        w = weight[:, start : start + x.shape[1]]
+        # a contiguous copy of the column slice: a strided [C_out, c] slice runs the product about 2x slower
+        w = weight[:, start : start + x.shape[1]].contiguous()
         start += x.shape[1]
         if ids is None:
             point_terms.append((x, w))

@@ -11,6 +11,22 @@ from fsd.model.layers import LinNormAct, Norm, accumulate_mm, linear_of_concat
 from fsd.ops.segment import segment_max, segment_mean
 
 
+def _segment_max_of_product(
+    x: Tensor, w_t: Tensor, ids: Tensor, num_segments: int, chunk: int = 8192
+) -> Tensor:
+    """segment_max(x @ w_t, ids, num_segments) without the [N, C] product: chunks of rows are multiplied and
+    max-pooled while in cache (a max is exact, so the result is the same). Inference only (no backward)."""
+    out: Tensor | None = None  # [S, C], in the product's dtype (bf16 under autocast)
+    for s in range(0, len(x), chunk):
+        y = x[s : s + chunk] @ w_t  # [n, C]
+        if out is None:
+            out = y.new_full((num_segments, y.shape[1]), float("-inf"))
+        out.scatter_reduce_(0, ids[s : s + chunk, None].expand(-1, y.shape[1]), y, reduce="amax")
+    if out is None:
+        return (x[:0] @ w_t).new_zeros(num_segments, w_t.shape[1])
+    return out.masked_fill_(out == float("-inf"), 0.0)  # empty segments: 0, as segment_max
+
+
 class DynamicVoxelEncoder(nn.Module):
     """Per-point features -> voxel features [V, C] with no cap on points per voxel.
 
@@ -66,8 +82,10 @@ class DynamicVoxelEncoder(nn.Module):
                 weight, b, folded = layer.fused()
                 if folded:
                     c = h.shape[1]
-                    y = segment_max(h @ weight[:, :c].T, point_to_voxel, num_voxels)  # [V, C]
-                    y = accumulate_mm(y if b is None else y.add_(b), voxel_feats, weight[:, c:].T)
+                    # contiguous column slices: a strided slice runs the [N, c] product about 2x slower
+                    w_h, w_p = weight[:, :c].contiguous(), weight[:, c:].contiguous()
+                    y = _segment_max_of_product(h, w_h.T, point_to_voxel, num_voxels)  # [V, C]
+                    y = accumulate_mm(y if b is None else y.add_(b), voxel_feats, w_p.T)
                 else:
                     y = layer[1](linear_of_concat(weight, parts, b))  # [N, C], norm per point
                     y = segment_max(y, point_to_voxel, num_voxels)  # [V, C]

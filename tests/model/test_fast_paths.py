@@ -147,3 +147,21 @@ def test_feature_precision_never_switches_off_an_outer_autocast():
     model.cfg = replace(model.cfg, test=replace(model.cfg.test, precision="fp32"))
     with torch.no_grad(), model._feature_amp(x):
         assert not torch.is_autocast_enabled("cpu")
+
+
+def test_chunked_segment_max_of_product_equals_the_full_product():
+    """The voxel encoder's last layer pools chunks of x @ w: the same maxima as pooling the whole product,
+    in the product's dtype, with 0 for an empty segment."""
+    from fsd.model.voxel_encoder import _segment_max_of_product
+    from fsd.ops.segment import segment_max
+
+    torch.manual_seed(0)
+    x, w_t = torch.randn(1000, 8), torch.randn(8, 6)
+    ids = torch.randint(0, 50, (1000,))
+    ids[ids == 7] = 8  # segment 7 is empty
+    want = segment_max(x @ w_t, ids, 51)
+    got = _segment_max_of_product(x, w_t, ids, 51, chunk=128)  # 8 chunks
+    assert torch.equal(got, want)
+    assert torch.all(got[7] == 0) and torch.all(got[50] == 0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert _segment_max_of_product(x, w_t, ids, 51, chunk=128).dtype == (x @ w_t).dtype

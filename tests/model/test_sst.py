@@ -30,7 +30,8 @@ def _oracle_attend(layer: WindowAttentionLayer, x, pos, groups):
 
 @pytest.mark.parametrize("grouping", ["bucket", "flat", "flat-block"])
 def test_window_attention_matches_per_group_oracle(grouping):
-    """Values and input gradients equal the oracle's (the groups' outputs are scattered in place)."""
+    """Values and input gradients equal the oracle's (the groups' outputs are scattered in place), in
+    training and at inference, however the groups are cut into chunks."""
     torch.manual_seed(0)
     cfg = EncoderConfig(
         d_model=16,
@@ -56,6 +57,11 @@ def test_window_attention_matches_per_group_oracle(grouping):
         (gx,) = torch.autograd.grad(got.sum(), [x])
         (wx,) = torch.autograd.grad(want.sum(), [x])
         torch.testing.assert_close(gx, wx, atol=1e-4, rtol=1e-4)
+        # inference (the in-place softmax), with one group per chunk and with every group in one chunk
+        for chunk in (1, 1 << 30):
+            layer.chunk_elements = chunk
+            with torch.no_grad():
+                torch.testing.assert_close(layer.attend(x, pos, groups), want, atol=1e-5, rtol=1e-4)
 
 
 def _groups_as_sets(coords: torch.Tensor, block: int) -> set[frozenset[tuple[int, ...]]]:
