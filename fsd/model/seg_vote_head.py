@@ -77,22 +77,21 @@ class SegVoteHead(nn.Module):
             return self._heads(h)
         weight, bias, folded = first.fused()
         rows = rows_of_concat(weight, parts, bias)
-        k = self.num_classes
-        seg: Tensor | None = None
-        vote: Tensor | None = None
+        k, s_ch = self.num_classes, self.seg_channels
+        out: Tensor | None = None
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
             h = first.finish(rows(s, e), folded)
             for layer in self.mlp[1:]:
                 h = layer(h)
-            if seg is None or vote is None:  # the compute dtype (under autocast) is known after one chunk
-                seg, vote = h.new_empty(n, self.seg_channels), h.new_empty(n, 3 * k)
-                w_seg, b_seg = self.seg.weight.to(h.dtype).T, self.seg.bias.to(h.dtype)
-                w_vote, b_vote = self.vote.weight.to(h.dtype).T, self.vote.bias.to(h.dtype)
-            torch.addmm(b_seg, h, w_seg, out=seg[s:e])
-            torch.addmm(b_vote, h, w_vote, out=vote[s:e])
-        assert seg is not None and vote is not None  # n > chunk here
-        return seg, vote.view(-1, k, 3)
+            if out is None:  # the compute dtype (under autocast) is known after one chunk
+                # segmentation and votes as one product: a 6- or 15-wide output costs nearly as much as 21
+                out = h.new_empty(n, s_ch + 3 * k)
+                w_out = torch.cat([self.seg.weight, self.vote.weight]).to(h.dtype).T.contiguous()
+                b_out = torch.cat([self.seg.bias, self.vote.bias]).to(h.dtype)
+            torch.addmm(b_out, h, w_out, out=out[s:e])
+        assert out is not None  # n > chunk here
+        return out[:, :s_ch], out[:, s_ch:].view(-1, k, 3)  # column views of one [N, S + 3K] buffer
 
     def class_scores(self, seg_logits: Tensor) -> Tensor:
         """Per-class foreground probabilities [N, K] from seg_logits [N, S] (sigmoid, or softmax minus bg)."""
