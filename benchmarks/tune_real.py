@@ -27,7 +27,7 @@ def candidates(base) -> dict[str, dict]:
     "nms_iou": InferenceConfig's). "local": a fixed points-per-voxel cap and no binding frame caps; "window":
     attention groups cut per window (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x
     predicted IoU) instead of the IoU branch alone; "zclamp": points beyond the z bounds moved onto them; "min group N": groups of fewer than N foreground points
-    dropped (GroupingConfig.min_group_points)."""
+    dropped (GroupingConfig.min_group_points, per class; "min vehicle group N": car, truck and bus only)."""
     g = base.grouping
     local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
     official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
@@ -49,9 +49,12 @@ def candidates(base) -> dict[str, dict]:
         "product nms 0.4": {"final_score": "product", "nms_iou": 0.4},
         "zclamp": {"z_clamp": True},
         "product zclamp": {"final_score": "product", "z_clamp": True},
-        "min group 3": {"min_group_points": 3},
-        "min group 5": {"min_group_points": 5},
-        "min group 8": {"min_group_points": 8},
+        "min group 3": {"min_group_points": (3,) * 5},
+        "min group 5": {"min_group_points": (5,) * 5},
+        "min group 8": {"min_group_points": (8,) * 5},
+        "min vehicle group 3": {"min_group_points": (3, 3, 3, 0, 0)},
+        "min vehicle group 5": {"min_group_points": (5, 5, 5, 0, 0)},
+        "min vehicle group 8": {"min_group_points": (8, 8, 8, 0, 0)},
     }
 
 

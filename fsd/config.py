@@ -91,9 +91,9 @@ class GroupingConfig:
     # every frame (a local rule: what one part of the scene holds never changes what another keeps);
     # 0: k is chosen per frame to fit max_fg_per_class, as above
     fg_voxel_k: int = 0
-    # groups of fewer foreground points are dropped before the group cap (0 or 1: none); a local rule, each group
-    # judged by its own size
-    min_group_points: int = 0
+    # per class: groups of fewer foreground points are dropped before the group cap (empty, 0 or 1: none); a local
+    # rule, each group judged by its own size
+    min_group_points: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

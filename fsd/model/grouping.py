@@ -162,8 +162,9 @@ def group_points(
     else:
         rank_by = segment_count(point_to_group, num_groups).float()  # [G]
     keep_group = rank_within(group_batch, rank_by) < cfg.max_groups  # [G]
-    if cfg.min_group_points > 1:
-        big = segment_count(point_to_group, num_groups) >= cfg.min_group_points  # [G]
+    if any(n > 1 for n in cfg.min_group_points):
+        least = torch.tensor(cfg.min_group_points, device=device)[group_class]  # [G]
+        big = segment_count(point_to_group, num_groups) >= least  # [G]
         # the cap then ranks only the groups that are large enough
         keep_group = big & (rank_within(group_batch, torch.where(big, rank_by, -torch.inf)) < cfg.max_groups)
     if not bool(keep_group.all()):
