@@ -54,6 +54,36 @@ def test_group_cap_keeps_the_best_scored_groups_not_the_largest():
     assert uncapped.num_groups == 2
 
 
+def test_min_group_points_drops_small_groups_of_the_named_classes_before_the_cap():
+    from fsd.model.grouping import group_points
+
+    # class 0 (car): a 40-point cluster at x=0 and a 4-point one at x=10; class 3 (pedestrian): 4 points at x=20
+    xyz = torch.zeros(48, 3)
+    xyz[:40, 0] = torch.linspace(-0.1, 0.1, 40)
+    xyz[40:44, 0] = 10 + torch.linspace(-0.05, 0.05, 4)
+    xyz[44:, 0] = 20 + torch.linspace(-0.01, 0.01, 4)
+    scores = torch.zeros(48, 5)
+    scores[:40, 0] = 0.5
+    scores[40:44, 0] = 0.9  # the small car group has the best mean score
+    scores[44:, 3] = 0.4  # below the big car group's mean score
+    batch = torch.zeros(48, dtype=torch.long)
+    offsets = torch.zeros(48, 5, 3)
+    cfg = replace(GroupingConfig(), score_thresh=(0.3,) * 5, cap_by="score", max_groups=1)
+    assert torch.equal(torch.sort(group_points(xyz, batch, scores, offsets, cfg, None).point_idx).values,
+                       torch.arange(40, 44))  # fmt: skip
+    # the small car group is dropped, so the cap of 1 keeps the big one
+    small_cars = replace(cfg, min_group_points=(5, 5, 5, 0, 0))
+    got = group_points(xyz, batch, scores, offsets, small_cars, None)
+    assert got.num_groups == 1 and torch.equal(torch.sort(got.point_idx).values, torch.arange(40))
+    # without the cap: both the big car group and the pedestrian group stay, and only the small car group goes
+    got = group_points(xyz, batch, scores, offsets, replace(small_cars, max_groups=10), None)
+    assert got.num_groups == 2
+    assert torch.equal(torch.sort(got.point_idx).values, torch.cat([torch.arange(40), torch.arange(44, 48)]))
+    assert sorted(got.group_class.tolist()) == [0, 3]
+    # off (the default): nothing is dropped
+    assert group_points(xyz, batch, scores, offsets, replace(cfg, max_groups=10), None).num_groups == 3
+
+
 def _near_and_far(offset_voxel: int = 0):
     """One frame: a dense near object (20 voxels x 60 points, high scores) and 300 sparse far points, one per
     voxel (lower scores)."""
