@@ -52,6 +52,8 @@ def candidates(base) -> dict[str, dict]:
         "min group 3": {"min_group_points": (3,) * 5},
         "min group 5": {"min_group_points": (5,) * 5},
         "min group 8": {"min_group_points": (8,) * 5},
+        "vehicle thr x0.85": {"score_thresh": tuple(t * 0.85 for t in g.score_thresh[:3]) + g.score_thresh[3:]},
+        "vehicle thr x0.7": {"score_thresh": tuple(t * 0.7 for t in g.score_thresh[:3]) + g.score_thresh[3:]},
         "min vehicle group 3": {"min_group_points": (3, 3, 3, 0, 0)},
         "min vehicle group 5": {"min_group_points": (5, 5, 5, 0, 0)},
         "min vehicle group 8": {"min_group_points": (8, 8, 8, 0, 0)},
