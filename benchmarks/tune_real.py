@@ -31,6 +31,11 @@ def candidates(base) -> dict[str, dict]:
     g = base.grouping
     local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
     official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
+
+    def vehicle_thresholds(scale: float) -> tuple[float, ...]:
+        """Car, truck and bus foreground thresholds scaled; pedestrian and cyclist unchanged."""
+        return tuple(t * scale for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])
+
     return {
         "shipped": {},
         "local k8": local,
@@ -52,8 +57,8 @@ def candidates(base) -> dict[str, dict]:
         "min group 3": {"min_group_points": (3,) * 5},
         "min group 5": {"min_group_points": (5,) * 5},
         "min group 8": {"min_group_points": (8,) * 5},
-        "vehicle thr x0.85": {"score_thresh": tuple(t * 0.85 for t in g.score_thresh[:3]) + g.score_thresh[3:]},
-        "vehicle thr x0.7": {"score_thresh": tuple(t * 0.7 for t in g.score_thresh[:3]) + g.score_thresh[3:]},
+        "vehicle thr x0.85": {"score_thresh": vehicle_thresholds(0.85)},
+        "vehicle thr x0.7": {"score_thresh": vehicle_thresholds(0.7)},
         "min vehicle group 3": {"min_group_points": (3, 3, 3, 0, 0)},
         "min vehicle group 5": {"min_group_points": (5, 5, 5, 0, 0)},
         "min vehicle group 8": {"min_group_points": (8, 8, 8, 0, 0)},
