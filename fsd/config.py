@@ -213,6 +213,8 @@ class FSDConfig:
         }
         if self.test.flip_bias:  # empty: no bias
             per_class["test.flip_bias"] = self.test.flip_bias
+        if self.grouping.min_group_points:  # empty: no group is too small
+            per_class["grouping.min_group_points"] = self.grouping.min_group_points
         if self.head.class_weight:  # empty: 1 for every class
             per_class["head.class_weight"] = self.head.class_weight
             if self.head.seg_loss != "softmax":

@@ -123,3 +123,20 @@ def test_average_checkpoints_means_float_tensors_and_keeps_the_newest_rest(tmp_p
         average(["--run", str(tmp_path), "--last", "4", "--out", str(tmp_path / "x.pt")])
     with pytest.raises(ValueError, match="different architectures"):
         average_state([{"w": torch.zeros(2)}, {"v": torch.zeros(2)}])
+
+
+def test_lost_by_stage_accounts_for_every_confident_box():
+    from benchmarks.lost_by_stage import lost_by_stage
+    from fsd.detector import load_detector
+    from fsd.sim import SimConfig, SimDataset
+
+    model = load_detector("cpu").model
+    clouds = [SimDataset("test", 1, SimConfig.training())[0].points]
+    still = lost_by_stage(model, clouds, 0.0, 0.3)
+    assert still["boxes"] > 0 and still["kept"] == still["boxes"]  # an unmoved cloud keeps every box
+    moved = lost_by_stage(model, clouds, 0.04, 0.3)
+    assert moved["boxes"] == still["boxes"]
+    lost = moved["proposal steady"] + moved["proposal moved"] + moved["proposal gone"]
+    assert moved["kept"] + lost == moved["boxes"]
+    by_size = moved["moved or gone, small group"] + moved["moved or gone, larger group"]
+    assert by_size == moved["proposal moved"] + moved["proposal gone"]

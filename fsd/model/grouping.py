@@ -161,12 +161,14 @@ def group_points(
         rank_by = segment_mean(torch.cat(score_parts)[:, None], point_to_group, num_groups)[:, 0]  # [G]
     else:
         rank_by = segment_count(point_to_group, num_groups).float()  # [G]
-    keep_group = rank_within(group_batch, rank_by) < cfg.max_groups  # [G]
+    big = None
     if any(n > 1 for n in cfg.min_group_points):
         least = torch.tensor(cfg.min_group_points, device=device)[group_class]  # [G]
         big = segment_count(point_to_group, num_groups) >= least  # [G]
-        # the cap then ranks only the groups that are large enough
-        keep_group = big & (rank_within(group_batch, torch.where(big, rank_by, -torch.inf)) < cfg.max_groups)
+        rank_by = torch.where(big, rank_by, -torch.inf)  # the cap ranks the large-enough groups first
+    keep_group = rank_within(group_batch, rank_by) < cfg.max_groups  # [G]
+    if big is not None:
+        keep_group &= big
     if not bool(keep_group.all()):
         new_id = torch.cumsum(keep_group.long(), 0) - 1  # [G]
         keep_point = keep_group[point_to_group]

@@ -127,3 +127,13 @@ def test_voxel_cap_thins_dense_objects_and_keeps_sparse_ones_whole():
     )
     with pytest.raises(ValueError, match="voxel"):
         foreground_mask(scores, batch, 0, replace(cfg, fg_cap="voxel"), None)
+
+
+def test_min_group_points_needs_one_entry_per_class():
+    from fsd.config import FSDConfig
+
+    with pytest.raises(ValueError, match="min_group_points"):
+        FSDConfig(grouping=replace(GroupingConfig(), min_group_points=(5,)))
+    assert FSDConfig(
+        grouping=replace(GroupingConfig(), min_group_points=(5, 5, 5, 0, 0))
+    ).grouping.min_group_points
