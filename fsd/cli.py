@@ -94,6 +94,20 @@ def build_parser() -> argparse.ArgumentParser:
         "(e.g. 1,1,1,3,3); overrides the preset's or the --init checkpoint's value",
     )
     tr.add_argument(
+        "--train-proposals",
+        type=int,
+        default=None,
+        help="stage 2 in training: at most this many stage-1 proposals per frame (CorrectionConfig."
+        "train_proposals); overrides the preset's or the --init checkpoint's value",
+    )
+    tr.add_argument(
+        "--gt-jitter-copies",
+        type=int,
+        default=None,
+        help="stage 2 in training: jittered copies of each ground-truth box added to the proposals "
+        "(CorrectionConfig.gt_jitter_copies); overrides the preset's or the --init checkpoint's value",
+    )
+    tr.add_argument(
         "--tilt-deg",
         type=float,
         default=0.0,

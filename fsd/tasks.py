@@ -85,7 +85,13 @@ def run_train(args):
         getattr(args, "stage2_direction", False),
         getattr(args, "flat_block", None),
         getattr(args, "seg_class_weight", None),
+        getattr(args, "train_proposals", None),
+        getattr(args, "gt_jitter_copies", None),
     )
+    if variant == "dense":
+        for flag in ("train_proposals", "gt_jitter_copies"):
+            if getattr(args, flag, None) is not None:
+                raise SystemExit(f"--{flag.replace('_', '-')}: the dense counterpart has no stage 2")
     consistency = getattr(args, "consistency", None)
     if consistency is not None:
         if consistency < 0:
@@ -169,10 +175,15 @@ def run_train(args):
 
 
 def train_overrides(
-    cfg, stage2_direction: bool = False, flat_block: int | None = None, seg_class_weight: str | None = None
+    cfg,
+    stage2_direction: bool = False,
+    flat_block: int | None = None,
+    seg_class_weight: str | None = None,
+    train_proposals: int | None = None,
+    gt_jitter_copies: int | None = None,
 ):
-    """The architecture `fsd train` builds: cfg with --stage2-direction, --flat-block and --seg-class-weight
-    applied."""
+    """The architecture `fsd train` builds: cfg with --stage2-direction, --flat-block, --seg-class-weight,
+    --train-proposals and --gt-jitter-copies applied."""
     if stage2_direction:
         cfg = replace(cfg, correction=replace(cfg.correction, direction=True))
     if flat_block is not None:
@@ -185,6 +196,15 @@ def train_overrides(
             cfg = replace(cfg, head=replace(cfg.head, class_weight=weights))
         except ValueError as err:
             raise SystemExit(f"--seg-class-weight {seg_class_weight!r}: {err}") from err
+    for flag, value, field, low in (
+        ("--train-proposals", train_proposals, "train_proposals", 1),
+        ("--gt-jitter-copies", gt_jitter_copies, "gt_jitter_copies", 0),
+    ):
+        if value is None:
+            continue
+        if value < low:
+            raise SystemExit(f"{flag} {value}: must be >= {low}")
+        cfg = replace(cfg, correction=replace(cfg.correction, **{field: value}))
     return cfg
 
 

@@ -129,6 +129,21 @@ def test_train_overrides_set_the_flat_block_and_the_direction_head():
             train_overrides(base, seg_class_weight=bad)
 
 
+
+def test_train_overrides_set_the_stage2_training_sample():
+    from fsd.tasks import train_overrides
+
+    base = PRESETS["cpu"]
+    out = train_overrides(base, train_proposals=256, gt_jitter_copies=4)
+    assert (out.correction.train_proposals, out.correction.gt_jitter_copies) == (256, 4)
+    assert replace(out, correction=base.correction) == base  # nothing else changes
+    assert train_overrides(base, gt_jitter_copies=0).correction.gt_jitter_copies == 0
+    with pytest.raises(SystemExit, match="train-proposals 0"):
+        train_overrides(base, train_proposals=0)
+    with pytest.raises(SystemExit, match="gt-jitter-copies -1"):
+        train_overrides(base, gt_jitter_copies=-1)
+
+
 def test_init_modules_loads_only_the_shared_stage_and_trains_the_rest_fresh(tmp_path, one_thread):
     """The Table 5 ablation's protocol: every variant takes the same stage 1 (voxel encoder, backbone,
     segmentation) from one checkpoint, frozen, and trains its own recognition stage from a fresh start."""
