@@ -130,6 +130,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim world's own, 0 for training and 1 for native; with mixed, each world keeps its own)",
     )
     tr.add_argument(
+        "--structure-detail",
+        type=float,
+        default=None,
+        help="simulator: structure detail in every training world (facades with recessed windows, shop fronts, "
+        "arcades and balconies; glass that loses or passes returns on buildings and vehicles; porous tree "
+        "crowns; mixed pixels at depth edges; SimConfig.structure_detail; 0: off, the default)",
+    )
+    tr.add_argument(
         "--consistency",
         type=float,
         default=None,

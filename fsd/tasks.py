@@ -119,6 +119,11 @@ def run_train(args):
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
     sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in worlds[sim_name]]
     clutter_used = [c.street_clutter for c in sim_cfgs]
+    detail = getattr(args, "structure_detail", None)
+    if detail is not None:
+        if detail < 0:
+            raise SystemExit(f"--structure-detail {detail}: must be >= 0")
+        sim_cfgs = [replace(c, structure_detail=detail) for c in sim_cfgs]
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -139,6 +144,7 @@ def run_train(args):
             "tilt_deg": tilt_deg,
             "sim": sim_name,
             "street_clutter": clutter_used[0] if len(clutter_used) == 1 else clutter_used,
+            "structure_detail": sim_cfgs[0].structure_detail,
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,
             "trans_xy": trans_xy,

@@ -129,7 +129,6 @@ def test_train_overrides_set_the_flat_block_and_the_direction_head():
             train_overrides(base, seg_class_weight=bad)
 
 
-
 def test_train_overrides_set_the_stage2_training_sample():
     from fsd.tasks import train_overrides
 

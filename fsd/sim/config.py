@@ -87,6 +87,13 @@ class SimConfig:
     # in open areas (no car-sized plain boxes: they taught real cars away). 0 turns it off and leaves every
     # frame of the base world bit-identical; 1 is the amount the fine-tunes used.
     street_clutter: float = 0.0
+    # Structure detail (hard negatives near tall structure, and the look of real glass): facades with
+    # recessed windows behind piers and floor bands, shop fronts and arcades on the ground floor, balconies;
+    # window glass on buildings and vehicles that loses most returns; porous tree crowns (branches and leaf
+    # clumps); mixed pixels, returns between a foreground edge and the background behind it. The value scales
+    # how often shop fronts, balconies and mixed pixels occur. 0 turns it off and leaves every frame of the
+    # base world bit-identical.
+    structure_detail: float = 0.0
 
     @staticmethod
     def training() -> SimConfig:

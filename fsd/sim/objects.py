@@ -4,7 +4,8 @@ Local frame: x along the heading, y left, z up, origin at the bottom centre of t
 builder draws its own dimensions and returns ``(l, w, h)`` plus parts that lie inside
 [-l/2, l/2] x [-w/2, w/2] x [0, h]. Parts are tuples:
 ``("box", cx, cy, cz, hx, hy, hz, refl)``, ``("cyl", cx, cy, r, z0, z1, refl)``,
-``("sph", cx, cy, cz, r, refl)``. Large vehicles are closed shells seen from outside, so a LiDAR never
+``("sph", cx, cy, cz, r, refl)``, each with an optional last element: the probability that a return from
+the part is lost (glass; 0 when absent). Large vehicles are closed shells seen from outside, so a LiDAR never
 returns points near their centres (FSD's "center feature missing").
 """
 
@@ -16,9 +17,11 @@ Part = tuple
 Model = tuple[tuple[float, float, float], list[Part]]
 
 
-def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, refl: float) -> Part:
-    """A box part from its extents."""
-    return (
+def _box(
+    x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, refl: float, drop: float = 0.0
+) -> Part:
+    """A box part from its extents; drop > 0 makes it glass (that share of its returns is lost)."""
+    part = (
         "box",
         (x0 + x1) / 2,
         (y0 + y1) / 2,
@@ -28,6 +31,7 @@ def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, refl:
         (z1 - z0) / 2,
         refl,
     )
+    return part + (drop,) if drop > 0 else part
 
 
 def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
@@ -41,8 +45,10 @@ def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
     return out
 
 
-def car(rng: np.random.Generator) -> Model:
-    """Passenger car: lower body, glass cabin set back behind a hood, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8."""
+def car(rng: np.random.Generator, glass_drop: float = 0.0) -> Model:
+    """Passenger car: lower body, glass cabin set back behind a hood, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8.
+
+    glass_drop: share of the cabin's returns that are lost (real windows pass or mirror most pulses)."""
     ln, w, h = rng.uniform(3.8, 5.2), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)
     paint = rng.uniform(0.05, 0.8)
     clear = rng.uniform(0.15, 0.3)
@@ -56,7 +62,7 @@ def car(rng: np.random.Generator) -> Model:
     cab_hw = w / 2 * rng.uniform(0.85, 0.95)
     parts = [
         _box(-ln / 2, ln / 2, -w / 2, w / 2, clear, body_top, paint),
-        _box(cab_x0, cab_x1, -cab_hw, cab_hw, body_top, h, rng.uniform(0.05, 0.25)),
+        _box(cab_x0, cab_x1, -cab_hw, cab_hw, body_top, h, rng.uniform(0.05, 0.25), glass_drop),
     ]
     parts += _wheels(rng, (ln / 2 - over, -ln / 2 + over), w, r, 0.11)
     return (ln, w, h), parts
@@ -80,10 +86,11 @@ def truck(rng: np.random.Generator) -> Model:
     return (ln, w, h), parts
 
 
-def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
+def bus(rng: np.random.Generator, articulated: bool = False, glass_drop: float = 0.0) -> Model:
     """City bus (l 10-13) or articulated bus (16-18, two sections joined by bellows); w 2.45-2.6, h 3-3.6.
 
-    Each section is a lower panel box plus a glass upper box over the same footprint, on wheels.
+    Each section is a lower panel box plus a glass upper box over the same footprint, on wheels; glass_drop is
+    the share of the glass's returns that are lost.
     """
     ln = rng.uniform(16.0, 18.0) if articulated else rng.uniform(10.0, 13.0)
     w, h = rng.uniform(2.45, 2.6), rng.uniform(3.0, 3.6)
@@ -93,10 +100,13 @@ def bus(rng: np.random.Generator, articulated: bool = False) -> Model:
     r = 0.5
 
     def section(x0: float, x1: float) -> list[Part]:
-        return [_box(x0, x1, -w / 2, w / 2, clear, belt, paint), _box(x0, x1, -w / 2, w / 2, belt, h, glass)]
+        return [
+            _box(x0, x1, -w / 2, w / 2, clear, belt, paint),
+            _box(x0, x1, -w / 2, w / 2, belt, h, glass, glass_drop),
+        ]
 
     # the windscreen reaches lower than the side windows: a glass front face down to 0.5-0.7 m (front vs back)
-    windscreen = _box(ln / 2 - 0.15, ln / 2, -w / 2, w / 2, rng.uniform(0.5, 0.7), h, glass)
+    windscreen = _box(ln / 2 - 0.15, ln / 2, -w / 2, w / 2, rng.uniform(0.5, 0.7), h, glass, glass_drop)
     if not articulated:
         parts = section(-ln / 2, ln / 2 - 0.15) + [windscreen]
         parts += _wheels(rng, (ln / 2 - 2.5, -ln / 2 + 3.0), w, r, 0.15)

@@ -2,8 +2,9 @@
 
 Three kinds, all upright (rotation about z only): oriented boxes (slab test in the box frame), vertical
 cylinders with flat caps (quadratic in xy plus cap planes) and spheres (quadratic). Every primitive
-carries a material reflectivity in [0, 1] and an ``owner``: the index of the labelled object it belongs
-to, or -1 for unlabelled clutter. Kernels work on ray/primitive *pairs* so that culling can hand them
+carries a material reflectivity in [0, 1], a ``drop`` probability (glass: the share of returns a hit on it
+loses, 0 for opaque surfaces) and an ``owner``: the index of the labelled object it belongs to, or -1 for
+unlabelled clutter. Kernels work on ray/primitive *pairs* so that culling can hand them
 only the candidates; they return the hit distance ``t`` (inf for a miss) and the unit surface normal.
 """
 
@@ -22,7 +23,8 @@ class Primitives:
 
     Boxes: box_center [B, 3] (geometric centre), box_half [B, 3] (half extents along the box's own x, y, z),
     box_yaw [B]. Cylinders: cyl_center [C, 2] (xy of the axis), cyl_radius [C], cyl_z [C, 2] (bottom, top).
-    Spheres: sph_center [S, 3], sph_radius [S]. ``*_refl`` reflectivity, ``*_owner`` int64 object index.
+    Spheres: sph_center [S, 3], sph_radius [S]. ``*_refl`` reflectivity, ``*_owner`` int64 object index,
+    ``*_drop`` probability that a return from the surface is lost (glass; empty arrays mean 0 everywhere).
     """
 
     box_center: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -30,19 +32,28 @@ class Primitives:
     box_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
     box_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
     box_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    box_drop: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cyl_center: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     cyl_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cyl_z: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     cyl_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cyl_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    cyl_drop: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sph_center: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     sph_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sph_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sph_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sph_drop: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def num_primitives(self) -> int:
         return len(self.box_yaw) + len(self.cyl_radius) + len(self.sph_radius)
+
+    def drop(self, kind: str) -> np.ndarray:
+        """Drop probability [n] of every primitive of one kind ("box", "cyl", "sph"); zeros when none was set."""
+        drop = getattr(self, f"{kind}_drop")
+        n = len(getattr(self, f"{kind}_owner"))
+        return drop if len(drop) == n else np.zeros(n)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Bounding cylinders of every primitive, boxes then cylinders then spheres.
@@ -78,36 +89,39 @@ class PrimitiveBuilder:
         self.cyls: list[tuple[float, ...]] = []
         self.sphs: list[tuple[float, ...]] = []
 
-    def box(self, cx, cy, cz, hx, hy, hz, yaw, refl, owner) -> None:
+    def box(self, cx, cy, cz, hx, hy, hz, yaw, refl, owner, drop=0.0) -> None:
         """Add an oriented box by its geometric centre and half extents."""
-        self.boxes.append((cx, cy, cz, hx, hy, hz, yaw, refl, owner))
+        self.boxes.append((cx, cy, cz, hx, hy, hz, yaw, refl, owner, drop))
 
-    def cylinder(self, cx, cy, radius, z0, z1, refl, owner) -> None:
+    def cylinder(self, cx, cy, radius, z0, z1, refl, owner, drop=0.0) -> None:
         """Add a vertical cylinder from z0 to z1."""
-        self.cyls.append((cx, cy, radius, z0, z1, refl, owner))
+        self.cyls.append((cx, cy, radius, z0, z1, refl, owner, drop))
 
-    def sphere(self, cx, cy, cz, radius, refl, owner) -> None:
-        self.sphs.append((cx, cy, cz, radius, refl, owner))
+    def sphere(self, cx, cy, cz, radius, refl, owner, drop=0.0) -> None:
+        self.sphs.append((cx, cy, cz, radius, refl, owner, drop))
 
     def build(self) -> Primitives:
-        b = np.array(self.boxes, dtype=np.float64).reshape(-1, 9)
-        c = np.array(self.cyls, dtype=np.float64).reshape(-1, 7)
-        s = np.array(self.sphs, dtype=np.float64).reshape(-1, 6)
+        b = np.array(self.boxes, dtype=np.float64).reshape(-1, 10)
+        c = np.array(self.cyls, dtype=np.float64).reshape(-1, 8)
+        s = np.array(self.sphs, dtype=np.float64).reshape(-1, 7)
         return Primitives(
             box_center=b[:, 0:3].copy(),
             box_half=b[:, 3:6].copy(),
             box_yaw=b[:, 6].copy(),
             box_refl=b[:, 7].copy(),
             box_owner=b[:, 8].astype(np.int64),
+            box_drop=b[:, 9].copy(),
             cyl_center=c[:, 0:2].copy(),
             cyl_radius=c[:, 2].copy(),
             cyl_z=c[:, 3:5].copy(),
             cyl_refl=c[:, 5].copy(),
             cyl_owner=c[:, 6].astype(np.int64),
+            cyl_drop=c[:, 7].copy(),
             sph_center=s[:, 0:3].copy(),
             sph_radius=s[:, 3].copy(),
             sph_refl=s[:, 4].copy(),
             sph_owner=s[:, 5].astype(np.int64),
+            sph_drop=s[:, 6].copy(),
         )
 
 

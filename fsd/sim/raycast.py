@@ -24,13 +24,15 @@ class RayHits:
 
     t: [R] float64 range in metres (inf: no hit); normal: [R, 3] unit surface normals; refl: [R]
     reflectivity of the hit surface (nan on a ground hit: the caller shades the ground); owner: [R] int64
-    (object index, -1 clutter, -2 ground, -3 no hit).
+    (object index, -1 clutter, -2 ground, -3 no hit); drop: [R] probability that the return is lost (the
+    hit surface's ``drop``: glass; 0 on the ground and on opaque surfaces).
     """
 
     t: np.ndarray
     normal: np.ndarray
     refl: np.ndarray
     owner: np.ndarray
+    drop: np.ndarray
 
 
 def candidate_pairs(
@@ -81,6 +83,7 @@ def cast(sensor: SensorSetup, prims: Primitives, ground: HeightField, max_range:
     normal = np.zeros((num_rays, 3))
     refl = np.full(num_rays, np.nan)
     owner = np.full(num_rays, -3, dtype=np.int64)
+    drop = np.zeros(num_rays)
 
     t_ground = ground.intersect(origin, dirs, max_range)  # [R]
     np.minimum(best, t_ground, out=best)
@@ -95,24 +98,26 @@ def cast(sensor: SensorSetup, prims: Primitives, ground: HeightField, max_range:
         d = dirs[r]
         if lo == 0:
             t, n = intersect_boxes(origin, d, prims.box_center[p], prims.box_half[p], prims.box_yaw[p])
-            rf, ow = prims.box_refl[p], prims.box_owner[p]
+            rf, ow, dp = prims.box_refl[p], prims.box_owner[p], prims.drop("box")[p]
         elif lo == nbox:
             t, n = intersect_cylinders(origin, d, prims.cyl_center[p], prims.cyl_radius[p], prims.cyl_z[p])
-            rf, ow = prims.cyl_refl[p], prims.cyl_owner[p]
+            rf, ow, dp = prims.cyl_refl[p], prims.cyl_owner[p], prims.drop("cyl")[p]
         else:
             t, n = intersect_spheres(origin, d, prims.sph_center[p], prims.sph_radius[p])
-            rf, ow = prims.sph_refl[p], prims.sph_owner[p]
+            rf, ow, dp = prims.sph_refl[p], prims.sph_owner[p], prims.drop("sph")[p]
         hit = t < max_range
-        results.append((r[hit], t[hit], n[hit], rf[hit], ow[hit]))
+        results.append((r[hit], t[hit], n[hit], rf[hit], ow[hit], dp[hit]))
         np.minimum.at(best, r[hit], t[hit])
 
-    for r, t, n, rf, ow in results:
+    for r, t, n, rf, ow, dp in results:
         win = t == best[r]
         normal[r[win]] = n[win]
         refl[r[win]] = rf[win]
         owner[r[win]] = ow[win]
+        drop[r[win]] = dp[win]
     on_ground = (owner == -3) & np.isfinite(best) & (best == t_ground)
     owner[on_ground] = GROUND_OWNER
     best[best > max_range] = np.inf
     owner[~np.isfinite(best)] = -3
-    return RayHits(t=best, normal=normal, refl=refl, owner=owner)
+    drop[owner < -1] = 0.0
+    return RayHits(t=best, normal=normal, refl=refl, owner=owner, drop=drop)

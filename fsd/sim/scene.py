@@ -220,15 +220,15 @@ class _Layout:
         for part in parts:
             kind, px, py = part[0], part[1], part[2]
             wx, wy = x + c * px - s * py, y + s * px + c * py
-            if kind == "box":
-                _, _, _, pz, hx, hy, hz, refl = part
-                b.box(wx, wy, z0 + pz, hx, hy, hz, yaw, refl, obj)
+            if kind == "box":  # an optional last element is the part's drop probability (glass)
+                pz, hx, hy, hz, refl = part[3:8]
+                b.box(wx, wy, z0 + pz, hx, hy, hz, yaw, refl, obj, *part[8:9])
             elif kind == "cyl":
-                _, _, _, r, za, zb, refl = part
-                b.cylinder(wx, wy, r, z0 + za, z0 + zb, refl, obj)
+                r, za, zb, refl = part[3:7]
+                b.cylinder(wx, wy, r, z0 + za, z0 + zb, refl, obj, *part[7:8])
             else:
-                _, _, _, pz, r, refl = part
-                b.sphere(wx, wy, z0 + pz, r, refl, obj)
+                pz, r, refl = part[3:6]
+                b.sphere(wx, wy, z0 + pz, r, refl, obj, *part[6:7])
 
     def place_road(self, model: objects.Model, u: float, v: float, rel_yaw: float, owner: int, margin: float):
         x, y = self.road.to_world(u, v)
@@ -283,15 +283,113 @@ def _place_buildings(lay: _Layout, side: float) -> None:
             parts.append(
                 objects._box(-length / 3, length / 3, -depth / 3, depth / 3, height, height + 4.0, refl)
             )
+        if lay.cfg.structure_detail > 0:  # the same footprint and height, a detailed street face
+            parts = _facade(rng, length, depth, height, refl, -side, lay.cfg.structure_detail)
         x, y = road.to_world(uc, v)
         lay.place(((length, depth, height + 4.0), parts), float(x), float(y), road.yaw, -1, 0.5)
 
 
-def _tree(rng: np.random.Generator) -> objects.Model:
+def _facade(
+    rng: np.random.Generator,
+    length: float,
+    depth: float,
+    height: float,
+    refl: float,
+    front: float,
+    amount: float,
+) -> list:
+    """A building whose street face (local y = front * depth / 2) has what real facades show a LiDAR.
+
+    Recessed windows behind piers and floor bands (the glass loses most returns), a ground floor that is a
+    shop front set back behind the upper floors (often on pillars, an arcade) and, on some buildings,
+    balconies with railings. Bays are separate parts so each primitive stays small for the ray culling. The
+    body keeps the plain building's footprint: everything lies within [-length/2, length/2] x [-depth/2,
+    depth/2] x [0, height].
+    """
+    floor_h = rng.uniform(2.9, 3.8)
+    floors = max(int(height // floor_h), 1)
+    top = height  # the top floor takes what is left over
+    bay = rng.uniform(2.5, 4.5)
+    bays = max(int(round(length / bay)), 1)
+    bay = length / bays
+    pier = rng.uniform(0.3, 0.45) * bay
+    band = rng.uniform(0.5, 1.1)  # the solid band under each floor's windows
+    recess = rng.uniform(0.15, 0.4)  # window glass behind the facade plane
+    balcony = rng.uniform() < 0.35 * amount and floors >= 2
+    bal_d = rng.uniform(0.9, 1.6) if balcony else 0.0
+    shop = rng.uniform() < 0.6 * amount and floors >= 2
+    shop_d = rng.uniform(0.5, 3.0) if shop else 0.0
+    glass_refl, glass_drop = rng.uniform(0.05, 0.2), rng.uniform(0.5, 0.95)
+    wall = float(np.clip(refl + rng.normal(0.0, 0.05), 0.05, 0.8))
+
+    def y_span(d0: float, d1: float) -> tuple[float, float]:
+        """Local y extent of a layer d0..d1 metres behind the street face (d0 < d1)."""
+        a, b = front * (depth / 2 - d0), front * (depth / 2 - d1)
+        return min(a, b), max(a, b)
+
+    face = bal_d  # the facade plane: balconies stand in front of it, inside the footprint
+    parts: list = []
+    z_body = floor_h if shop else 0.0
+    # the body behind the window glass, upper floors (or all floors when there is no shop front)
+    y0, y1 = y_span(face + recess + 0.02, depth)
+    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, top, wall))
+    y0, y1 = y_span(face + recess, face + recess + 0.02)
+    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, top, glass_refl, glass_drop))
+    if shop:  # the ground floor: glass shop front set back, the upper floors over it
+        y0, y1 = y_span(face + shop_d + 0.02, depth)
+        parts.append(objects._box(-length / 2, length / 2, y0, y1, 0.0, floor_h, wall))
+        y0, y1 = y_span(face + shop_d, face + shop_d + 0.02)
+        parts.append(
+            objects._box(-length / 2, length / 2, y0, y1, 0.3, floor_h - 0.3, glass_refl, glass_drop)
+        )
+        if rng.uniform() < 0.5:  # an arcade: pillars on the facade line carry the upper floors
+            y0, y1 = y_span(face, face + 0.5)
+            for i in range(bays + 1):
+                x = -length / 2 + min(max(i * bay, 0.25), length - 0.25)
+                parts.append(objects._box(x - 0.25, x + 0.25, y0, y1, 0.0, floor_h, wall))
+    y0, y1 = y_span(face, face + recess)
+    for i in range(bays):  # piers between the windows, floor bands under them
+        x0 = -length / 2 + i * bay
+        parts.append(objects._box(x0, x0 + pier, y0, y1, z_body, top, wall))
+        for f in range(1 if shop else 0, floors):
+            z = f * floor_h
+            parts.append(objects._box(x0 + pier, x0 + bay, y0, y1, z, min(z + band, top), wall))
+    if balcony:  # a slab and a railing in front of every other bay, on every floor above the ground
+        rail_refl, rail_drop = (glass_refl, glass_drop) if rng.uniform() < 0.3 else (wall, 0.0)
+        for i in range(int(rng.integers(0, 2)), bays, 2):
+            x0, x1 = -length / 2 + i * bay + 0.1, -length / 2 + (i + 1) * bay - 0.1
+            for f in range(1, floors):
+                z = f * floor_h
+                y0, y1 = y_span(0.0, bal_d)
+                parts.append(objects._box(x0, x1, y0, y1, z - 0.15, z, wall))
+                y0, y1 = y_span(0.0, 0.05)
+                parts.append(objects._box(x0, x1, y0, y1, z, z + 1.0, rail_refl, rail_drop))
+    return parts
+
+
+def _tree(rng: np.random.Generator, porous: bool = False) -> objects.Model:
+    """A tree: a trunk and a crown of a few solid spheres, or (porous) a crown that rays partly pass
+    through: branches and small leaf clumps scattered through an ellipsoid, as real crowns return."""
     trunk_r, trunk_h = rng.uniform(0.12, 0.3), rng.uniform(1.5, 3.5)
     crown = rng.uniform(1.0, 2.5)
     parts: list = [("cyl", 0.0, 0.0, trunk_r, 0.0, trunk_h + 0.5, rng.uniform(0.2, 0.4))]
     leaf = rng.uniform(0.3, 0.7)
+    if porous:
+        crown_h = crown * rng.uniform(1.6, 2.6)
+        for _ in range(int(rng.integers(2, 5))):  # main branches up into the crown
+            a = rng.uniform(-np.pi, np.pi)
+            off = rng.uniform(0.2, 0.6) * crown
+            parts.append(
+                ("cyl", off * np.cos(a), off * np.sin(a), 0.06, trunk_h, trunk_h + 0.6 * crown_h, 0.3)
+            )
+        n = int(np.clip(crown * crown * crown_h * rng.uniform(3.0, 8.0), 20, 220))
+        while len(parts) < n:
+            q = rng.uniform(-1.0, 1.0, 3)
+            if float(q @ q) > 1.0:
+                continue
+            r = rng.uniform(0.08, 0.25)
+            parts.append(("sph", q[0] * crown, q[1] * crown, trunk_h + crown_h / 2 * (1 + q[2]), r, leaf))
+        return (2 * crown + 0.5, 2 * crown + 0.5, trunk_h + crown_h + 0.3), parts
     for _ in range(int(rng.integers(3, 8))):
         rr = crown * rng.uniform(0.5, 0.9)
         off = rng.uniform(-1, 1, 2) * (crown - rr)
@@ -342,11 +440,12 @@ def _place_open_side(lay: _Layout, side: float) -> None:
             u += seg + rng.uniform(0.0, 3.0)
     u = -r + rng.uniform(0, 10)
     while u < r:
-        lay.place_road(_tree(rng), u, road.v_c + side * (edge + rng.uniform(2.0, 5.0)), 0.0, -1, 0.2)
+        porous = lay.cfg.structure_detail > 0
+        lay.place_road(_tree(rng, porous), u, road.v_c + side * (edge + rng.uniform(2.0, 5.0)), 0.0, -1, 0.2)
         u += rng.uniform(6.0, 20.0)
     for _ in range(int(r * rng.uniform(0.1, 0.3))):
         v = road.v_c + side * rng.uniform(edge + 3.0, r)
-        model = _tree(rng) if rng.uniform() < 0.5 else _bush(rng)
+        model = _tree(rng, lay.cfg.structure_detail > 0) if rng.uniform() < 0.5 else _bush(rng)
         lay.place_road(model, rng.uniform(-r, r), v, 0.0, -1, 0.2)
 
 
@@ -439,19 +538,23 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
     def count(rng_range: tuple[int, int]) -> int:
         return int(rng.integers(rng_range[0], rng_range[1] + 1))
 
+    def glass() -> float:
+        """Share of a vehicle's window returns that are lost (drawn only with structure detail on)."""
+        return float(rng.uniform(0.3, 0.8)) if cfg.structure_detail > 0 else 0.0
+
     tries = 25
     plan = [
         (
             CAR,
             count(cfg.num_cars),
-            lambda: objects.car(rng),
+            lambda: objects.car(rng, glass()),
             dict(lane=0.55, parked=0.2, cross=0.15, lot=lot),
         ),
         (TRUCK, count(cfg.num_trucks), lambda: objects.truck(rng), dict(lane=0.7, parked=0.15, cross=0.15)),
         (
             BUS,
             count(cfg.num_buses),
-            lambda: objects.bus(rng, articulated=bool(rng.uniform() < cfg.articulated_bus_prob)),
+            lambda: objects.bus(rng, bool(rng.uniform() < cfg.articulated_bus_prob), glass()),
             dict(lane=0.75, parked=0.1, cross=0.15),
         ),
         (

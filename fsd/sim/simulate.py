@@ -71,6 +71,28 @@ class SimResult:
     hits: RayHits
 
 
+def _mixed_pixels(
+    rng: np.random.Generator,
+    hits: RayHits,
+    sensor: SensorSetup,
+    ray: np.ndarray,
+    t: np.ndarray,
+    amount: float,
+) -> np.ndarray:
+    """Ranges t [N] of the rays ray [N], with mixed pixels: where a neighbouring azimuth column's ray of the
+    same beam hits more than 0.3 m further away (a depth edge inside the beam's footprint), a share
+    0.3 x amount of the returns lands between the two surfaces, as real sensors report a blend of both
+    echoes. A neighbour that hits nothing (sky) blends nothing."""
+    num_el, num_az = sensor.num_beams, sensor.azimuth_steps
+    col, beam = ray // num_el, ray % num_el
+    far = np.where(np.isfinite(hits.t), hits.t, -np.inf)
+    t_nb = np.maximum(far[((col + 1) % num_az) * num_el + beam], far[((col - 1) % num_az) * num_el + beam])
+    edge = t_nb - t > 0.3
+    mixed = edge & (rng.uniform(size=len(t)) < min(0.3 * amount, 1.0))
+    frac = rng.uniform(0.1, 0.9, size=len(t))
+    return np.where(mixed, t + frac * (np.where(edge, t_nb, t) - t), t)
+
+
 def simulate(seed: int, cfg: SimConfig = SimConfig()) -> SimResult:
     """Simulate one frame under a seed, keeping the scene and per-point provenance."""
     rng = np.random.default_rng(seed)
@@ -101,10 +123,22 @@ def simulate(seed: int, cfg: SimConfig = SimConfig()) -> SimResult:
     t_noisy = np.clip(t + noise, cfg.min_range_m, cfg.max_range_m)
 
     ray, t, d, owner = ray[keep], t[keep], d[keep], owner[keep]
-    xyz = origin[None, :] + t_noisy[keep][:, None] * d
+    t_out, inten = t_noisy[keep], intensity[keep]
+    if cfg.structure_detail > 0:  # drawn after the base world's draws, which stay as they were
+        t_out = _mixed_pixels(rng, hits, sensor, ray, t_out, cfg.structure_detail)
+        # glass passes or mirrors most pulses: a third of those return nothing, the rest return from
+        # behind the pane (a vehicle's seats 0.2-1.2 m in, a room 0.5-4 m in)
+        passed = rng.uniform(size=len(ray)) < hits.drop[ray]
+        lost = passed & (rng.uniform(size=len(ray)) < 0.35)
+        behind = np.where(owner >= 0, rng.uniform(0.2, 1.2, len(ray)), rng.uniform(0.5, 4.0, len(ray)))
+        t_out = np.where(passed, np.minimum(t_out + behind, cfg.max_range_m), t_out)
+        sel = ~lost
+        ray, t, d, owner, t_out, inten = ray[sel], t[sel], d[sel], owner[sel], t_out[sel], inten[sel]
+        inten = np.where(passed[sel], inten * 0.5, inten)  # through glass, a weaker echo
+    xyz = origin[None, :] + t_out[:, None] * d
     points = np.empty((len(ray), 4), dtype=np.float32)
     points[:, :3] = xyz
-    points[:, 3] = np.clip(intensity[keep], 0.0, 1.0)
+    points[:, 3] = np.clip(inten, 0.0, 1.0)
 
     boxes = scene.boxes.astype(np.float32)
     num_points = points_in_boxes(points, boxes).sum(axis=0).astype(np.int64)

@@ -187,3 +187,48 @@ def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world
     capsys.readouterr()
     assert main(["train", "--street-clutter", "-1", "--steps", "1", "--out", "/nonexistent/never"]) == 2
     assert capsys.readouterr().err == "fsd train: --street-clutter -1.0: must be >= 0\n"
+
+
+def test_structure_detail_is_off_by_default_and_leaves_the_base_world_alone():
+    assert SimConfig().structure_detail == 0.0 and SimConfig.native().structure_detail == 0.0
+    base = simulate(7, SMALL)
+    again = simulate(7, replace(SMALL, structure_detail=0.0))
+    assert base.frame.points.tobytes() == again.frame.points.tobytes()
+    assert not base.hits.drop.any()  # no glass without it
+
+
+def test_facades_keep_the_building_footprint_and_have_glass():
+    from fsd.sim.scene import _facade
+
+    rng = np.random.default_rng(3)
+    for front in (-1.0, 1.0):
+        for _ in range(20):
+            length, depth, height = rng.uniform(8, 30), rng.uniform(6, 20), rng.uniform(3, 25)
+            parts = _facade(rng, length, depth, height, 0.3, front, 1.0)
+            assert all(p[0] == "box" for p in parts)
+            c, h = np.array([p[1:4] for p in parts]), np.array([p[4:7] for p in parts])
+            assert (np.abs(c[:, 0]) + h[:, 0] <= length / 2 + 1e-9).all()
+            assert (np.abs(c[:, 1]) + h[:, 1] <= depth / 2 + 1e-9).all()
+            assert (c[:, 2] - h[:, 2] >= -1e-9).all() and (c[:, 2] + h[:, 2] <= height + 1e-9).all()
+            glass = [p for p in parts if len(p) == 9]
+            assert glass and all(0 < p[8] < 1 for p in glass)
+            # the glass stands behind the street face, which is the side at y = front * depth / 2
+            assert all(front * p[2] < depth / 2 for p in glass)
+
+
+def test_structure_detail_passes_loses_and_blends_returns():
+    cfg = replace(SimConfig.native(), sensor="hdl64", structure_detail=1.0)
+    passed = mixed = glass_kept = glass_hits = 0
+    for seed in range(3):
+        r = simulate(seed, cfg)
+        sensor_xyz = r.sensor.origin
+        rng_ = np.linalg.norm(r.frame.points[:, :3].astype(np.float64) - sensor_xyz, axis=1)
+        off = np.abs(rng_ - r.range_clean)  # range noise is at most a few cm
+        on_glass = r.hits.drop[r.ray_index] > 0
+        passed += int((on_glass & (off > 0.15)).sum())  # returned from behind the pane
+        mixed += int((~on_glass & (off > 0.15)).sum())  # blended at a depth edge
+        glass_kept += int(on_glass.sum())
+        glass_hits += int(((r.hits.drop > 0) & (r.hits.t >= cfg.min_range_m)).sum())
+        assert (r.scene.prims.box_drop > 0).any()
+    assert passed > 100 and mixed > 100
+    assert glass_kept < 0.8 * glass_hits  # some of the pulses that hit glass come back from nowhere
