@@ -51,8 +51,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--last", type=int, default=5, help="how many of the newest kept checkpoints to average")
     p.add_argument("--out", required=True, help="the averaged checkpoint")
+    p.add_argument(
+        "--max-step",
+        type=int,
+        default=None,
+        help="ignore checkpoints after this step (where a run was stopped)",
+    )
     args = p.parse_args(argv)
     ckpts = sorted(Path(args.run).glob("step_*.pt"))
+    if args.max_step is not None:
+        ckpts = [c for c in ckpts if int(c.stem.removeprefix("step_")) <= args.max_step]
     if args.last < 1:
         raise SystemExit(f"--last {args.last}: must be >= 1")
     if len(ckpts) < args.last:

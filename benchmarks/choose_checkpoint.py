@@ -29,6 +29,11 @@ def objective(real: dict) -> float:
     return sum(aps) / len(aps) if aps else 0.0
 
 
+def _step(ckpt: Path) -> int:
+    """The training step of a kept checkpoint step_NNNNNN.pt."""
+    return int(ckpt.stem.removeprefix("step_"))
+
+
 def main(argv: list[str] | None = None) -> int:
     from fsd.data.real_data import default_av1_val
     from fsd.tasks import run_eval
@@ -50,13 +55,28 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="only checkpoints with at most this many false positives per frame (at their reporting score) qualify",
     )
+    p.add_argument(
+        "--max-step",
+        type=int,
+        default=None,
+        help="ignore checkpoints after this step (where a run was stopped)",
+    )
+    p.add_argument(
+        "--every", type=int, default=None, help="only the run's checkpoints at multiples of this many steps"
+    )
     args = p.parse_args(argv)
     if args.data is None:
         args.data = default_av1_val()
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
     kind = args.data.partition(":")[0]
-    ckpts = sorted(Path(args.run).glob("step_*.pt")) + [Path(c) for c in args.extra.split(",") if c]
+    ckpts = [
+        c
+        for c in sorted(Path(args.run).glob("step_*.pt"))
+        if (args.max_step is None or _step(c) <= args.max_step)
+        and (args.every is None or _step(c) % args.every == 0)
+    ]
+    ckpts += [Path(c) for c in args.extra.split(",") if c]
     if not ckpts:
         raise SystemExit(f"{args.run}: no step_*.pt (train with --keep-checkpoints)")
     rows = []

@@ -41,6 +41,8 @@ def load_sets(names: list[str], real: Path):
 
     out = []
     for name in filter(None, names):
+        if name not in SETS:
+            raise SystemExit(f"unknown real set {name!r}: expected one of {', '.join(SETS)}")
         spec = SETS[name].format(real=real)
         try:
             out.append((name, load_split(spec)))

@@ -12,7 +12,8 @@
 #   the evaluation every set in it.
 # --dry-run (or DRY_RUN=1): print every command, run none.
 # RUNS (default runs/reproduce): where the training runs go. STUDIES=1: also the side studies of docs/TRAINING.md
-#   that were evaluated and not shipped. REPORT (default 0.5): the reporting threshold, read off tune_real's table.
+#   that were evaluated and not shipped. REPORT (default 0.5): stage 2's reporting threshold, read off tune_real's
+#   table; PICK3 and REPORT3 (defaults "product zclamp" and 0.4): stage 3's inference settings and reporting score.
 # It writes fsd/weights/cpu.pt, benchmarks/weights/dense_cpu.pt and docs/metrics/*.json.
 set -euo pipefail
 DRY_RUN=${DRY_RUN:-0}
@@ -36,6 +37,8 @@ BIN=.venv/bin
 RUNS=${RUNS:-runs/reproduce}
 STUDIES=${STUDIES:-0}
 REPORT=${REPORT:-0.5}
+PICK3=${PICK3:-product zclamp}
+REPORT3=${REPORT3:-0.4}
 export OMP_NUM_THREADS=1
 
 # show CMD...: print the command on one line, as a shell would read it back ("+ " first).
@@ -112,14 +115,44 @@ pick CHOSEN "$RUNS/real_mix/step_CHOSEN.pt" \
 # 2.3 The grouping and the reporting threshold on av1-val: REPORT is the lowest score of the table whose false
 #     positives per frame stay under half the budget of 3; the shipped file is written with it.
 run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --data "av1-val:$AV1" --only "shipped,local k8" \
-  --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real.json
+  --report 0.3,0.4,0.5,0.6 --json docs/metrics/tune_real_stage2.json
 run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN" --data "av1-val:$AV1" --write fsd/weights/cpu.pt \
   --pick shipped --report-thresh "$REPORT"
+
+# ---- Stage 3: the mixed-world fine-tune (docs/TRAINING.md, "The mixed-world fine-tune") ----
+# 3.1 Capped and native-resolution simulated worlds (one of each per batch) mixed with av1-train (40%), from
+#     stage 2's weights. The shipped run was stopped at step 2500 of its 3000-step schedule: --max-step.
+run $BIN/fsd train --init fsd/weights/cpu.pt --sim mixed --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 \
+  --steps 3000 --lr 3e-4 --seed 51 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/mixed"
+# 3.2 The checkpoint: the kept ones and the mean of the last five, at most 1.5 false positives per frame on av1-val,
+#     the best mean of vehicle and pedestrian AP. (The shipped choice also weighed a shift-consistency run's
+#     checkpoints, which lost; docs/TRAINING.md.)
+run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/mixed" --last 5 --max-step 2500 \
+  --out "$RUNS/mixed/avg_last5.pt"
+pick CHOSEN3 "$RUNS/mixed/step_CHOSEN.pt" \
+  $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/mixed" --data "av1-val:$AV1" --max-step 2500 \
+  --extra "$RUNS/mixed/avg_last5.pt" --max-fp 1.5 --print-path
+# 3.3 The inference settings (PICK3, default "product zclamp") and the reporting score (REPORT3, default 0.4) on
+#     av1-val, read off tune_real's table as in 2.3; the shipped file is written with them.
+run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN3" --data "av1-val:$AV1" \
+  --only "shipped,product,zclamp,product zclamp,product local k8" --report 0.4,0.3,0.5,0.6 \
+  --json docs/metrics/tune_real.json
+run $BIN/python benchmarks/tune_real.py --checkpoint "$CHOSEN3" --data "av1-val:$AV1" --write fsd/weights/cpu.pt \
+  --pick "$PICK3" --report-thresh "$REPORT3"
 
 # ---- The dense counterpart, the comparison in the tables below (same budget and seed as 1.1) ----
 run env OMP_NUM_THREADS=2 $BIN/fsd train --preset cpu --variant dense --dense-range 51.2 --steps 5000 \
   --batch-size 2 --num-frames 2000 --seed 0 --threads 2 --out "$RUNS/dense"
 run cp "$RUNS/dense/model.pt" benchmarks/weights/dense_cpu.pt
+# The dense counterpart under stage 3's recipe from its own weights, chosen on av1-val among its checkpoints up to
+# step 1750 (FSD's shipped step of that schedule), and both on every real set and the simulated test split.
+run $BIN/fsd train --init benchmarks/weights/dense_cpu.pt --sim mixed --data "sim+av1-train:$AV1" --real-share 0.4 \
+  --trans-xy 3 --steps 3000 --lr 3e-4 --seed 51 --threads 1 --ckpt-every 250 --keep-checkpoints \
+  --out "$RUNS/dense_mixed"
+pick DENSE_MIXED "$RUNS/dense_mixed/step_CHOSEN.pt" \
+  $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/dense_mixed" --data "av1-val:$AV1" --max-step 1750 \
+  --print-path
+run cp "$DENSE_MIXED" benchmarks/weights/dense_cpu_mixed.pt
 
 # ---- Evaluation (docs/TRAINING.md) ----
 # The simulated test split (200 frames, fp32), stage 1 beside it (the file of the weights of edfe6d9, the shipped
@@ -135,9 +168,13 @@ run $BIN/fsd eval --checkpoint fsd/weights/cpu.pt --variant nogc --data sim:test
   --json docs/metrics/fsd_nogc_sim_test.json
 run $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu.pt --data sim:test --frames 200 \
   --json docs/metrics/dense_sim_test.json
+run $BIN/fsd eval --checkpoint benchmarks/weights/dense_cpu_mixed.pt --data sim:test --frames 200 \
+  --json docs/metrics/dense_mixed_sim_test.json
 # Every real set, side by side; simulated against real statistics; steadiness under small input changes.
 run $BIN/python benchmarks/real_frames.py --checkpoint "fsd/weights/cpu.pt,$PRETRAINED,benchmarks/weights/dense_cpu.pt" \
   --real-data "$REAL" --json docs/metrics/real_frames.json
+run $BIN/python benchmarks/real_frames.py --checkpoint fsd/weights/cpu.pt,benchmarks/weights/dense_cpu_mixed.pt \
+  --real-data "$REAL" --json docs/metrics/real_frames_dense_mixed_vs_fsd.json
 run $BIN/python benchmarks/sim_vs_real.py --checkpoint fsd/weights/cpu.pt --real-data "$REAL" \
   --json docs/metrics/sim_vs_real.json
 run $BIN/python benchmarks/stability.py --checkpoint fsd/weights/cpu.pt --rigid --threads 1 --real-data "$REAL"

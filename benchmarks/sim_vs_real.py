@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sim-frames", type=int, default=20)
-    p.add_argument("--presets", default="training,native", help="comma list: training, native, benchmark")
+    p.add_argument(
+        "--presets",
+        default="training,native",
+        help="comma list: training, native, benchmark; NAME+detail is that preset with structure_detail 1",
+    )
     p.add_argument(
         "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"
     )
@@ -101,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     sources: list[tuple[str, list[Frame]]] = []
     for name in args.presets.split(","):
-        cfg = presets[name] if args.sensor is None else presets[name].with_sensor(args.sensor)
+        base, _, extra = name.partition("+")
+        if base not in presets or extra not in ("", "detail"):
+            raise SystemExit(f"--presets: unknown preset {name!r} (training, native, benchmark, NAME+detail)")
+        cfg = presets[base] if not extra else replace(presets[base], structure_detail=1.0)
+        cfg = cfg if args.sensor is None else cfg.with_sensor(args.sensor)
         ds = SimDataset("val", args.sim_frames, cfg)
         label = f"sim {name}" + (f" ({args.sensor})" if args.sensor else "")
         sources.append((label, [ds[i] for i in range(len(ds))]))

@@ -84,6 +84,12 @@ def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_
     extra.with_name("avg_av1-val.json").write_text(json.dumps(real(0.95, 0.6, 1.0)))
     assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--extra", str(extra)]) == 0
     assert capsys.readouterr().out.strip().endswith("avg.pt")
+    # a run stopped at step 2, or its checkpoints at every second step only: step 3 is not a candidate
+    base = ["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--max-fp", "1.5"]
+    assert choose([*base, "--max-step", "2"]) == 0
+    assert capsys.readouterr().out.strip().endswith("step_000001.pt")
+    with pytest.raises(SystemExit, match="at most 1.5 false positives"):
+        choose([*base, "--every", "2"])  # step 2 alone, with too many false positives
     with pytest.raises(SystemExit, match="real validation"):
         choose(["--run", str(tmp_path), "--data", "sim:val"])
 
@@ -119,6 +125,16 @@ def test_average_checkpoints_means_float_tensors_and_keeps_the_newest_rest(tmp_p
     assert torch.equal(out["model"]["w"], torch.full((2, 2), 4.0))  # mean of steps 500 and 750
     assert int(out["model"]["bn.num_batches_tracked"]) == 750 and out["config"] == {"step": 750}
     assert out["averaged_from"] == ["step_000500.pt", "step_000750.pt"]
+    assert (
+        average(
+            ["--run", str(tmp_path), "--last", "2", "--max-step", "500", "--out", str(tmp_path / "a2.pt")]
+        )
+        == 0
+    )
+    assert torch.load(tmp_path / "a2.pt", weights_only=False)["averaged_from"] == [
+        "step_000250.pt",
+        "step_000500.pt",
+    ]
     with pytest.raises(SystemExit, match="fewer than --last 4"):
         average(["--run", str(tmp_path), "--last", "4", "--out", str(tmp_path / "x.pt")])
     with pytest.raises(ValueError, match="different architectures"):
