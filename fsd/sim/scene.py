@@ -378,9 +378,9 @@ def _tree(rng: np.random.Generator, porous: bool = False) -> objects.Model:
         crown_h = crown * rng.uniform(1.6, 2.6)
         for _ in range(int(rng.integers(2, 5))):  # main branches up into the crown
             a = rng.uniform(-np.pi, np.pi)
-            off = rng.uniform(0.2, 0.6) * crown
+            reach = rng.uniform(0.2, 0.6) * crown
             parts.append(
-                ("cyl", off * np.cos(a), off * np.sin(a), 0.06, trunk_h, trunk_h + 0.6 * crown_h, 0.3)
+                ("cyl", reach * np.cos(a), reach * np.sin(a), 0.06, trunk_h, trunk_h + 0.6 * crown_h, 0.3)
             )
         n = int(np.clip(crown * crown * crown_h * rng.uniform(3.0, 8.0), 20, 220))
         while len(parts) < n:
