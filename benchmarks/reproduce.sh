@@ -220,4 +220,27 @@ if [ "$STUDIES" = 1 ]; then
   run $BIN/python benchmarks/real_frames.py \
     --checkpoint "$RUNS/study_dense_real/step_002000.pt,$RUNS/real_mix/step_002000.pt" --real-data "$REAL" \
     --json docs/metrics/real_frames_dense_vs_fsd_step2000.json
+  # S.3 Stage 2 alone on a larger sample (256 proposals, four jittered copies of each ground truth), from the shipped
+  #     weights (docs/TRAINING.md, "The stage-2 fine-tune"); S.4 the whole model on the structure-detail world;
+  #     S.5 S.3's recipe on S.4's step 2000. Candidates: every 500 steps, chosen on av1-val with at most 1.5 false
+  #     positives per frame, then checked on the 4 cm row and the simulated test split.
+  run $BIN/fsd train --init fsd/weights/cpu.pt --train-only correction --train-proposals 256 --gt-jitter-copies 4 \
+    --sim mixed --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 3000 --lr 3e-4 --seed 61 --threads 1 \
+    --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_stage2"
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim mixed --structure-detail 1 --data "sim+av1-train:$AV1" \
+    --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 62 --threads 1 --ckpt-every 250 --keep-checkpoints \
+    --out "$RUNS/study_detail"
+  run $BIN/fsd train --init "$RUNS/study_detail/step_002000.pt" --train-only correction --train-proposals 256 \
+    --gt-jitter-copies 4 --sim mixed --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 1000 --lr 3e-4 \
+    --seed 63 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_detail_stage2"
+  for study in study_stage2 study_detail study_detail_stage2; do
+    run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/$study" --data "av1-val:$AV1" --every 500 --max-fp 1.5
+  done
+  pick DETAIL "$RUNS/study_detail/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_detail" --data "av1-val:$AV1" --every 500 \
+    --max-fp 1.5 --print-path
+  run $BIN/python benchmarks/tune_real.py --checkpoint "$DETAIL" --data "av1-val:$AV1" --only shipped --report 0.4
+  run $BIN/fsd eval --checkpoint "$DETAIL" --precision fp32 --data sim:test --frames 200
+  run $BIN/python benchmarks/sim_vs_real.py --presets training,training+detail,native,native+detail --sim-frames 20 \
+    --sets av1-val,av2 --real-data "$REAL" --json docs/metrics/sim_vs_real_detail.json
 fi
