@@ -131,11 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--structure-detail",
-        type=float,
         default=None,
-        help="simulator: structure detail in every training world (facades with recessed windows, shop fronts, "
+        help="simulator: structure detail in the training worlds (facades with recessed windows, shop fronts, "
         "arcades and balconies; glass that loses or passes returns on buildings and vehicles; porous tree "
-        "crowns; mixed pixels at depth edges; SimConfig.structure_detail; 0: off, the default)",
+        "crowns; mixed pixels at depth edges; SimConfig.structure_detail; 0: off, the default): one amount "
+        "for every world, or one per world (with --sim mixed: training,native, e.g. 0,1)",
     )
     tr.add_argument(
         "--consistency",

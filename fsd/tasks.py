@@ -121,9 +121,18 @@ def run_train(args):
     clutter_used = [c.street_clutter for c in sim_cfgs]
     detail = getattr(args, "structure_detail", None)
     if detail is not None:
-        if detail < 0:
-            raise SystemExit(f"--structure-detail {detail}: must be >= 0")
-        sim_cfgs = [replace(c, structure_detail=detail) for c in sim_cfgs]
+        try:
+            amounts = [float(v) for v in str(detail).split(",")]
+        except ValueError:
+            raise SystemExit(f"--structure-detail {detail!r}: expected a number or one per world") from None
+        if len(amounts) == 1:
+            amounts *= len(sim_cfgs)
+        if len(amounts) != len(sim_cfgs) or min(amounts) < 0:
+            raise SystemExit(
+                f"--structure-detail {detail}: one amount >= 0, or one per world of --sim {sim_name} "
+                f"({len(sim_cfgs)})"
+            )
+        sim_cfgs = [replace(c, structure_detail=a) for c, a in zip(sim_cfgs, amounts, strict=True)]
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -144,7 +153,7 @@ def run_train(args):
             "tilt_deg": tilt_deg,
             "sim": sim_name,
             "street_clutter": clutter_used[0] if len(clutter_used) == 1 else clutter_used,
-            "structure_detail": sim_cfgs[0].structure_detail,
+            "structure_detail": [c.structure_detail for c in sim_cfgs],
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,
             "trans_xy": trans_xy,

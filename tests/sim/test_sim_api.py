@@ -232,3 +232,29 @@ def test_structure_detail_passes_loses_and_blends_returns():
         assert (r.scene.prims.box_drop > 0).any()
     assert passed > 100 and mixed > 100
     assert glass_kept < 0.8 * glass_hits  # some of the pulses that hit glass come back from nowhere
+
+
+def test_structure_detail_flag_takes_one_amount_or_one_per_world(capsys):
+    from fsd.cli import main
+
+    for bad, why in (
+        ("-1", "one amount >= 0"),
+        ("0,1", "one per world of --sim training (1)"),
+        ("x", "expected"),
+    ):
+        capsys.readouterr()
+        assert main(["train", "--structure-detail", bad, "--steps", "1", "--out", "/nonexistent/never"]) == 2
+        assert why in capsys.readouterr().err, bad
+    capsys.readouterr()
+    argv = [
+        "train",
+        "--sim",
+        "mixed",
+        "--structure-detail",
+        "0,1,1",
+        "--steps",
+        "1",
+        "--out",
+        "/nonexistent/n",
+    ]
+    assert main(argv) == 2 and "(2)" in capsys.readouterr().err
