@@ -19,6 +19,10 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from choose_checkpoint import kept_checkpoints  # noqa: E402
+
 
 def average_state(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """The element-wise mean of floating-point entries; other entries from the last state. Same keys and
@@ -58,9 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         help="ignore checkpoints after this step (where a run was stopped)",
     )
     args = p.parse_args(argv)
-    ckpts = sorted(Path(args.run).glob("step_*.pt"))
-    if args.max_step is not None:
-        ckpts = [c for c in ckpts if int(c.stem.removeprefix("step_")) <= args.max_step]
+    ckpts = kept_checkpoints(args.run, args.max_step)
     if args.last < 1:
         raise SystemExit(f"--last {args.last}: must be >= 1")
     if len(ckpts) < args.last:

@@ -29,9 +29,15 @@ def objective(real: dict) -> float:
     return sum(aps) / len(aps) if aps else 0.0
 
 
-def _step(ckpt: Path) -> int:
-    """The training step of a kept checkpoint step_NNNNNN.pt."""
-    return int(ckpt.stem.removeprefix("step_"))
+def kept_checkpoints(run: str | Path, max_step: int | None = None, every: int | None = None) -> list[Path]:
+    """A run's kept step_NNNNNN.pt in step order: those up to max_step (where a run was stopped) and, with
+    every, only those at multiples of that many steps."""
+    out = []
+    for ckpt in sorted(Path(run).glob("step_*.pt")):
+        step = int(ckpt.stem.removeprefix("step_"))
+        if (max_step is None or step <= max_step) and (every is None or step % every == 0):
+            out.append(ckpt)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,13 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.data.startswith("sim"):
         raise SystemExit("choose on a real validation split, not on simulated frames")
     kind = args.data.partition(":")[0]
-    ckpts = [
-        c
-        for c in sorted(Path(args.run).glob("step_*.pt"))
-        if (args.max_step is None or _step(c) <= args.max_step)
-        and (args.every is None or _step(c) % args.every == 0)
+    ckpts = kept_checkpoints(args.run, args.max_step, args.every) + [
+        Path(c) for c in args.extra.split(",") if c
     ]
-    ckpts += [Path(c) for c in args.extra.split(",") if c]
     if not ckpts:
         raise SystemExit(f"{args.run}: no step_*.pt (train with --keep-checkpoints)")
     rows = []

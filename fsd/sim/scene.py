@@ -307,8 +307,7 @@ def _facade(
     depth/2] x [0, height].
     """
     floor_h = rng.uniform(2.9, 3.8)
-    floors = max(int(height // floor_h), 1)
-    top = height  # the top floor takes what is left over
+    floors = max(int(height // floor_h), 1)  # the top floor takes what is left over
     bay = rng.uniform(2.5, 4.5)
     bays = max(int(round(length / bay)), 1)
     bay = length / bays
@@ -332,9 +331,9 @@ def _facade(
     z_body = floor_h if shop else 0.0
     # the body behind the window glass, upper floors (or all floors when there is no shop front)
     y0, y1 = y_span(face + recess + 0.02, depth)
-    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, top, wall))
+    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, height, wall))
     y0, y1 = y_span(face + recess, face + recess + 0.02)
-    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, top, glass_refl, glass_drop))
+    parts.append(objects._box(-length / 2, length / 2, y0, y1, z_body, height, glass_refl, glass_drop))
     if shop:  # the ground floor: glass shop front set back, the upper floors over it
         y0, y1 = y_span(face + shop_d + 0.02, depth)
         parts.append(objects._box(-length / 2, length / 2, y0, y1, 0.0, floor_h, wall))
@@ -350,10 +349,10 @@ def _facade(
     y0, y1 = y_span(face, face + recess)
     for i in range(bays):  # piers between the windows, floor bands under them
         x0 = -length / 2 + i * bay
-        parts.append(objects._box(x0, x0 + pier, y0, y1, z_body, top, wall))
+        parts.append(objects._box(x0, x0 + pier, y0, y1, z_body, height, wall))
         for f in range(1 if shop else 0, floors):
             z = f * floor_h
-            parts.append(objects._box(x0 + pier, x0 + bay, y0, y1, z, min(z + band, top), wall))
+            parts.append(objects._box(x0 + pier, x0 + bay, y0, y1, z, min(z + band, height), wall))
     if balcony:  # a slab and a railing in front of every other bay, on every floor above the ground
         rail_refl, rail_drop = (glass_refl, glass_drop) if rng.uniform() < 0.3 else (wall, 0.0)
         for i in range(int(rng.integers(0, 2)), bays, 2):
@@ -438,14 +437,14 @@ def _place_open_side(lay: _Layout, side: float) -> None:
             seg = rng.uniform(4.0, 10.0)
             lay.place_road(_fence(rng, seg), u + seg / 2, v, 0.0, -1, 0.05)
             u += seg + rng.uniform(0.0, 3.0)
+    porous = lay.cfg.structure_detail > 0
     u = -r + rng.uniform(0, 10)
     while u < r:
-        porous = lay.cfg.structure_detail > 0
         lay.place_road(_tree(rng, porous), u, road.v_c + side * (edge + rng.uniform(2.0, 5.0)), 0.0, -1, 0.2)
         u += rng.uniform(6.0, 20.0)
     for _ in range(int(r * rng.uniform(0.1, 0.3))):
         v = road.v_c + side * rng.uniform(edge + 3.0, r)
-        model = _tree(rng, lay.cfg.structure_detail > 0) if rng.uniform() < 0.5 else _bush(rng)
+        model = _tree(rng, porous) if rng.uniform() < 0.5 else _bush(rng)
         lay.place_road(model, rng.uniform(-r, r), v, 0.0, -1, 0.2)
 
 

@@ -189,12 +189,12 @@ def test_street_clutter_adds_unlabelled_hard_negatives_and_leaves_the_base_world
     assert capsys.readouterr().err == "fsd train: --street-clutter -1.0: must be >= 0\n"
 
 
-def test_structure_detail_is_off_by_default_and_leaves_the_base_world_alone():
+def test_structure_detail_is_off_by_default_and_adds_no_glass():
+    """Off, the world has no glass; that its frames are the ones from before is guarded by the simulated
+    test split's metrics pinned in tests/test_shipped_metrics.py."""
     assert SimConfig().structure_detail == 0.0 and SimConfig.native().structure_detail == 0.0
     base = simulate(7, SMALL)
-    again = simulate(7, replace(SMALL, structure_detail=0.0))
-    assert base.frame.points.tobytes() == again.frame.points.tobytes()
-    assert not base.hits.drop.any()  # no glass without it
+    assert not base.hits.drop.any() and not base.scene.prims.box_drop.any()
 
 
 def test_facades_keep_the_building_footprint_and_have_glass():
