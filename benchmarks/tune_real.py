@@ -24,7 +24,7 @@ import torch
 
 def candidates(base) -> dict[str, dict]:
     """name -> grouping overrides (key "flat_block": the encoder's; "z_clamp": VoxelConfig's; "final_score" and
-    "nms_iou": InferenceConfig's). "local": a fixed points-per-voxel cap and no binding frame caps; "window":
+    "nms_iou": InferenceConfig's; "max_proposals": CorrectionConfig's, stage 2's proposals per frame). "local": a fixed points-per-voxel cap and no binding frame caps; "window":
     attention groups cut per window (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x
     predicted IoU) instead of the IoU branch alone; "zclamp": points beyond the z bounds moved onto them; "min
     group N": groups of fewer than N foreground points dropped (GroupingConfig.min_group_points, per class; "min
@@ -41,6 +41,7 @@ def candidates(base) -> dict[str, dict]:
         "shipped": {},
         "local k8": local,
         "local k4": {**local, "fg_voxel_k": 4},
+        "local k8 rois300": {**local, "max_proposals": 300},
         "local k8 thr<=0.5": {**local, "score_thresh": official},
         "local k8 thr x0.85": {**local, "score_thresh": tuple(t * 0.85 for t in g.score_thresh)},
         "local k8 thr x1.1": {**local, "score_thresh": tuple(min(0.95, t * 1.1) for t in g.score_thresh)},
@@ -74,6 +75,8 @@ def with_settings(base, settings: dict):
         cfg = replace(cfg, encoder=replace(cfg.encoder, flat_block=settings.pop("flat_block")))
     if "z_clamp" in settings:
         cfg = replace(cfg, voxel=replace(cfg.voxel, z_clamp=settings.pop("z_clamp")))
+    if "max_proposals" in settings:
+        cfg = replace(cfg, correction=replace(cfg.correction, max_proposals=settings.pop("max_proposals")))
     test_keys = {k: settings.pop(k) for k in ("final_score", "nms_iou") if k in settings}
     if test_keys:
         cfg = replace(cfg, test=replace(cfg.test, **test_keys))

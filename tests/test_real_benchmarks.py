@@ -108,6 +108,9 @@ def test_tune_real_candidates_override_what_they_name():
     local = with_settings(base, cands["product local k8"])
     assert local.test.final_score == "product" and local.grouping.fg_voxel_k == 8
     assert with_settings(base, cands["window"]).encoder.flat_block == 1
+    rois = with_settings(base, cands["local k8 rois300"])
+    assert rois.correction.max_proposals == 300 and base.correction.max_proposals != 300
+    assert rois.grouping.fg_voxel_k == 8 and rois.grouping.max_groups == 1000
     assert cands["product"] == {"final_score": "product"}  # with_settings copies: the candidate is untouched
 
 
