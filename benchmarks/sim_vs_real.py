@@ -30,6 +30,13 @@ from real_frames import SETS, load_sets  # noqa: E402
 from fsd.structures import CLASS_NAMES, VEHICLE_CLASSES, Frame  # noqa: E402
 
 VEHICLE_IDS = [CLASS_NAMES.index(c) for c in VEHICLE_CLASSES]
+#: What a preset's +EXTRA parts change in its SimConfig.
+EXTRAS: dict[str, dict[str, Any]] = {
+    "detail": {"structure_detail": 1.0},
+    "trees": {"street_trees": 1.0},
+    "city": {"building_height_m": (5.0, 40.0), "building_setback_m": (0.3, 3.0)},
+    "inverted": {"twin_lidar": "inverted"},
+}
 PED = CLASS_NAMES.index("pedestrian")
 
 
@@ -89,7 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--presets",
         default="training,native",
-        help="comma list: training, native, benchmark; NAME+detail is that preset with structure_detail 1",
+        help="comma list: training, native, benchmark, each with optional +EXTRA parts (EXTRAS: detail, "
+        "structure_detail 1; trees, street_trees 1; city, taller buildings closer to the sidewalk; inverted, "
+        "twin_lidar inverted), e.g. "
+        "native+detail+trees",
     )
     p.add_argument(
         "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"
@@ -106,10 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     }
     sources: list[tuple[str, list[Frame]]] = []
     for name in args.presets.split(","):
-        base, _, extra = name.partition("+")
-        if base not in presets or extra not in ("", "detail"):
-            raise SystemExit(f"--presets: unknown preset {name!r} (training, native, benchmark, NAME+detail)")
-        cfg = presets[base] if not extra else replace(presets[base], structure_detail=1.0)
+        base, *extras = name.split("+")
+        if base not in presets or not set(extras) <= set(EXTRAS):
+            raise SystemExit(
+                f"--presets: unknown preset {name!r} (training, native, benchmark, each +{'/+'.join(EXTRAS)})"
+            )
+        cfg = presets[base]
+        for extra in extras:
+            cfg = replace(cfg, **EXTRAS[extra])
         cfg = cfg if args.sensor is None else cfg.with_sensor(args.sensor)
         ds = SimDataset("val", args.sim_frames, cfg)
         label = f"sim {name}" + (f" ({args.sensor})" if args.sensor else "")

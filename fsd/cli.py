@@ -138,6 +138,20 @@ def build_parser() -> argparse.ArgumentParser:
         "for every world, or one per world (with --sim mixed: training,native, e.g. 0,1)",
     )
     tr.add_argument(
+        "--street-trees",
+        default=None,
+        help="simulator: rows of street trees along the sidewalks, porous crowns over them "
+        "(SimConfig.street_trees; 0: off, the default; 1: one every 7-16 m per side): one amount for every "
+        "world, or one per world (with --sim mixed: training,native)",
+    )
+    tr.add_argument(
+        "--twin-lidar",
+        default=None,
+        help="simulator: how the twin VLP-32C style mounts its second sensor (SimConfig.twin_lidar): stacked "
+        "(the default) or inverted (upside down, as Argoverse 1 and 2 mount it); one for every world, or one "
+        "per world (with --sim mixed: training,native)",
+    )
+    tr.add_argument(
         "--consistency",
         type=float,
         default=None,

@@ -30,6 +30,25 @@ from fsd.sim.simulate import simulate
 from fsd.structures import CLASS_NAMES, score_thresholds
 
 
+def _per_world(sim_cfgs: list, field: str, value: str | None, sim_name: str) -> list:
+    """sim_cfgs with SimConfig.<field> set from a flag's value: one amount >= 0 for every world, or one per
+    world (comma-separated); None leaves them as they are."""
+    if value is None:
+        return sim_cfgs
+    flag = "--" + field.replace("_", "-")
+    try:
+        amounts = [float(v) for v in str(value).split(",")]
+    except ValueError:
+        raise SystemExit(f"{flag} {value!r}: expected a number or one per world") from None
+    if len(amounts) == 1:
+        amounts *= len(sim_cfgs)
+    if len(amounts) != len(sim_cfgs) or min(amounts) < 0:
+        raise SystemExit(
+            f"{flag} {value}: one amount >= 0, or one per world of --sim {sim_name} ({len(sim_cfgs)})"
+        )
+    return [replace(c, **{field: a}) for c, a in zip(sim_cfgs, amounts, strict=True)]
+
+
 def run_train(args):
     """`fsd train`: train a preset on simulated data; returns the final checkpoint path."""
     from fsd.train import TrainConfig, train  # torch
@@ -119,20 +138,18 @@ def run_train(args):
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
     sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in worlds[sim_name]]
     clutter_used = [c.street_clutter for c in sim_cfgs]
-    detail = getattr(args, "structure_detail", None)
-    if detail is not None:
-        try:
-            amounts = [float(v) for v in str(detail).split(",")]
-        except ValueError:
-            raise SystemExit(f"--structure-detail {detail!r}: expected a number or one per world") from None
-        if len(amounts) == 1:
-            amounts *= len(sim_cfgs)
-        if len(amounts) != len(sim_cfgs) or min(amounts) < 0:
+    for flag in ("structure_detail", "street_trees"):
+        sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)
+    twin = getattr(args, "twin_lidar", None)
+    if twin is not None:
+        kinds = str(twin).split(",")
+        kinds = kinds * len(sim_cfgs) if len(kinds) == 1 else kinds
+        if len(kinds) != len(sim_cfgs) or not set(kinds) <= {"stacked", "inverted"}:
             raise SystemExit(
-                f"--structure-detail {detail}: one amount >= 0, or one per world of --sim {sim_name} "
+                f"--twin-lidar {twin}: stacked or inverted, or one per world of --sim {sim_name} "
                 f"({len(sim_cfgs)})"
             )
-        sim_cfgs = [replace(c, structure_detail=a) for c, a in zip(sim_cfgs, amounts, strict=True)]
+        sim_cfgs = [replace(c, twin_lidar=k) for c, k in zip(sim_cfgs, kinds, strict=True)]
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -154,6 +171,8 @@ def run_train(args):
             "sim": sim_name,
             "street_clutter": clutter_used[0] if len(clutter_used) == 1 else clutter_used,
             "structure_detail": [c.structure_detail for c in sim_cfgs],
+            "street_trees": [c.street_trees for c in sim_cfgs],
+            "twin_lidar": [c.twin_lidar for c in sim_cfgs],
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,
             "trans_xy": trans_xy,

@@ -33,8 +33,13 @@ class SimConfig:
     # vlp32: Velodyne VLP-32C-like non-uniform -25..+15 deg (Argoverse 2 style);
     # hdl64: HDL-64E-like -24.9..+2 deg (KITTI style); os128: 128 beams -25..+15 deg;
     # hdl32: HDL-32E-like -30.7..+10.7 deg, ~1084 azimuth steps (nuScenes style);
-    # vlp32x2: two stacked VLP-32C, 64 beams interleaved around the horizon (Argoverse 1 and 2 style).
+    # vlp32x2: two VLP-32C, 64 beams interleaved around the horizon (Argoverse 1 and 2 style; twin_lidar says
+    # how the second one is mounted).
     sensor: SensorStyle = "random"
+    # The vlp32x2 style's second sensor: "stacked" (upright, beams half a step above the first's: -25..+15 deg)
+    # or "inverted" (upside down, as Argoverse 1 and 2 mount their lower VLP-32C: -15..+25 deg, so the rig sees
+    # facades and crowns high above the road). Only the elevations differ; every random draw stays the same.
+    twin_lidar: Literal["stacked", "inverted"] = "stacked"
     # Probabilities of vlp32, hdl64, os128, hdl32 (and vlp32x2, when a fifth value is given) when
     # sensor == "random".
     style_probs: tuple[float, ...] = (0.3, 0.3, 0.2, 0.2)
@@ -94,6 +99,14 @@ class SimConfig:
     # how often shop fronts, balconies and mixed pixels occur. 0 turns it off and leaves every frame of the
     # base world bit-identical.
     structure_detail: float = 0.0
+    # Street trees (tall structure over the street, which real frames have far more of: a real frame has 41-47%
+    # of its points more than 2 m up, the base world 14-16%): a row of trees along every sidewalk, buildings
+    # behind it or not, porous crowns from 2.5-4.5 m up spreading over the sidewalk; the value scales how densely
+    # they stand (1: one every 7-16 m per side). 0 turns them off and leaves every frame bit-identical.
+    street_trees: float = 0.0
+    # Buildings along the road: height above the ground and setback behind the sidewalk, uniform ranges.
+    building_height_m: Range = (3.0, 25.0)
+    building_setback_m: Range = (0.5, 6.0)
 
     @staticmethod
     def training() -> SimConfig:

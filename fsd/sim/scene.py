@@ -270,13 +270,13 @@ def _place_buildings(lay: _Layout, side: float) -> None:
     while u < r:
         length = rng.uniform(8.0, 30.0)
         depth = rng.uniform(6.0, 20.0)
-        setback = rng.uniform(0.5, 6.0)
+        setback = rng.uniform(*lay.cfg.building_setback_m)
         uc = u + length / 2
         u += length + rng.uniform(0.0, 12.0)
         if road.has_cross and abs(uc - road.cross_u) < road.cross_half + length / 2 + road.sidewalk:
             continue
         v = road.v_c + side * (hw + setback + depth / 2)
-        height = rng.uniform(3.0, 25.0)
+        height = rng.uniform(*lay.cfg.building_height_m)
         refl = rng.uniform(0.1, 0.6)
         parts = [objects._box(-length / 2, length / 2, -depth / 2, depth / 2, 0.0, height, refl)]
         if rng.uniform() < 0.3 and height > 6:  # a setback upper storey
@@ -366,11 +366,17 @@ def _facade(
     return parts
 
 
-def _tree(rng: np.random.Generator, porous: bool = False) -> objects.Model:
-    """A tree: a trunk and a crown of a few solid spheres, or (porous) a crown that rays partly pass
-    through: branches and small leaf clumps scattered through an ellipsoid, as real crowns return."""
-    trunk_r, trunk_h = rng.uniform(0.12, 0.3), rng.uniform(1.5, 3.5)
-    crown = rng.uniform(1.0, 2.5)
+def _tree(
+    rng: np.random.Generator,
+    porous: bool = False,
+    trunk_m: tuple[float, float] = (1.5, 3.5),
+    crown_m: tuple[float, float] = (1.0, 2.5),
+) -> objects.Model:
+    """A tree: a trunk (height in trunk_m) and a crown (radius in crown_m) of a few solid spheres, or (porous) a
+    crown that rays partly pass through: branches and small leaf clumps scattered through an ellipsoid, as real
+    crowns return."""
+    trunk_r, trunk_h = rng.uniform(0.12, 0.3), rng.uniform(*trunk_m)
+    crown = rng.uniform(*crown_m)
     parts: list = [("cyl", 0.0, 0.0, trunk_r, 0.0, trunk_h + 0.5, rng.uniform(0.2, 0.4))]
     leaf = rng.uniform(0.3, 0.7)
     if porous:
@@ -394,6 +400,24 @@ def _tree(rng: np.random.Generator, porous: bool = False) -> objects.Model:
         off = rng.uniform(-1, 1, 2) * (crown - rr)
         parts.append(("sph", off[0], off[1], trunk_h + crown + rng.uniform(-0.5, 0.5) * crown, rr, leaf))
     return (2 * crown, 2 * crown, trunk_h + 2.5 * crown), parts
+
+
+def _place_street_trees(lay: _Layout, amount: float) -> None:
+    """SimConfig.street_trees: a row of trees along both sidewalks, crowns 1.5-3.5 m in radius from 2.5-4.5 m
+    up, spreading over the sidewalk and at most 0.5 m over the road (tall vehicles park at the curb). The
+    crowns are porous (branches and leaf clumps: nothing hangs below the crown's base, so pedestrians walk
+    under them), and only the trunk claims ground; the cross road's mouth stays clear."""
+    rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
+    hw = road.half_width
+    for side in (-1.0, 1.0):
+        u = -r + rng.uniform(0, 10)
+        while u < r:
+            (size, _, h), parts = _tree(rng, True, (2.5, 4.5), (1.5, 3.5))
+            crown = (size - 0.5) / 2
+            v = road.v_c + side * (hw + max(0.6, crown - 0.5))
+            if not (road.has_cross and abs(u - road.cross_u) < road.cross_half + crown):
+                lay.place_road(((0.8, 0.8, h), parts), u, v, 0.0, -1, 0.1)
+            u += rng.uniform(7.0, 16.0) / amount
 
 
 def _bush(rng: np.random.Generator) -> objects.Model:
@@ -531,6 +555,8 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
     for side in sides:
         _place_buildings(lay, side)
     open_sides = [s for s in (-1.0, 1.0) if s not in sides]
+    if cfg.street_trees > 0:  # drawn after the buildings, before anything else claims the sidewalks
+        _place_street_trees(lay, cfg.street_trees)
     lot = 0.1 if open_sides else 0.0
     hw, sw = road.half_width, road.sidewalk
 

@@ -20,9 +20,14 @@ OS128_ELEVATIONS_DEG = np.linspace(-25.0, 15.0, 128)
 #: HDL-32E-like table (nuScenes LIDAR_TOP): uniform -30.67..+10.67 deg.
 HDL32_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)
 
-#: Two stacked VLP-32C (Argoverse 1 and 2): the second sensor's beams fall half a step (0.17 deg) above the
-#: first's, so the 64 beams interleave around the horizon.
+#: Two stacked VLP-32C, both upright: the second sensor's beams fall half a step (0.17 deg) above the
+#: first's, so the 64 beams interleave around the horizon (SimConfig.twin_lidar "stacked", the default).
 VLP32X2_ELEVATIONS_DEG = np.sort(np.concatenate([VLP32_ELEVATIONS_DEG, VLP32_ELEVATIONS_DEG + 0.17]))
+#: The Argoverse 1 and 2 rig (SimConfig.twin_lidar "inverted"): the lower VLP-32C is mounted upside down (its
+#: calibration rotates it 180 degrees about a horizontal axis), so its beams point -15..+25 deg; its sparse
+#: beams look up at facades and crowns, where the upright one's look down at the road. It sits about 0.11 m
+#: below the upper one; with one origin, the half-step offset stands in for that.
+VLP32X2_INVERTED_ELEVATIONS_DEG = np.sort(np.concatenate([VLP32_ELEVATIONS_DEG, 0.17 - VLP32_ELEVATIONS_DEG]))
 
 #: Styles in the order of SimConfig.style_probs (a 4-value style_probs draws among the first four only).
 STYLES: tuple[str, ...] = ("vlp32", "hdl64", "os128", "hdl32", "vlp32x2")
@@ -103,7 +108,12 @@ def sample_sensor(rng: np.random.Generator, cfg: SimConfig) -> SensorSetup:
         style = STYLES[int(rng.choice(len(probs), p=probs / probs.sum()))]
     else:
         style = cfg.sensor
-    table = np.deg2rad(_TABLES[style])
+    if style == "vlp32x2" and cfg.twin_lidar == "inverted":
+        table = np.deg2rad(VLP32X2_INVERTED_ELEVATIONS_DEG)
+    elif style == "vlp32x2" and cfg.twin_lidar != "stacked":
+        raise ValueError(f"twin_lidar {cfg.twin_lidar!r}: expected 'stacked' or 'inverted'")
+    else:
+        table = np.deg2rad(_TABLES[style])
     elevations = np.sort(table + rng.normal(0.0, np.deg2rad(cfg.elevation_jitter_deg), len(table)))
     lo, hi = cfg.azimuth_steps if cfg.azimuth_steps is not None else _AZIMUTH_STEPS[style]
     steps = int(rng.integers(lo, hi + 1)) * rng.uniform(*cfg.density_scale)

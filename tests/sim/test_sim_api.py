@@ -96,6 +96,28 @@ def test_sensor_presets(style, beams, lo, hi):
     assert 1.6 <= s.mount_height <= 2.0
 
 
+def test_inverted_twin_lidar_looks_up_to_25_degrees_and_keeps_the_draws():
+    """The Argoverse rig: the lower VLP-32C upside down, so the 64 beams span -25..+25 deg; the stacked
+    default and every random draw (mount, resolution, return model) stay as they were."""
+    stacked = SimConfig().with_sensor("vlp32x2")
+    inverted = replace(stacked, twin_lidar="inverted")
+    a, b = (sample_sensor(np.random.default_rng(3), c) for c in (stacked, inverted))
+    el = np.rad2deg(b.elevations)
+    assert b.num_beams == 64 and np.all(np.diff(el) > 0)
+    assert el.min() == pytest.approx(-25, abs=0.2) and el.max() == pytest.approx(25.17, abs=0.2)
+    assert (el > 2).sum() == 21 and (np.rad2deg(a.elevations) > 2).sum() == 12  # beams that see high up
+    assert (a.mount_height, a.azimuth_steps, a.azimuth_offset) == (
+        b.mount_height,
+        b.azimuth_steps,
+        b.azimuth_offset,
+    )
+    hi = [float((simulate(s, replace(SMALL, sensor="vlp32x2", twin_lidar=t)).frame.points[:, 2] > 2).mean())
+          for t in ("stacked", "inverted") for s in (1, 2)]  # fmt: skip
+    assert hi[2] + hi[3] > hi[0] + hi[1]  # more returns from high structure
+    with pytest.raises(ValueError, match="twin_lidar"):
+        sample_sensor(np.random.default_rng(0), replace(stacked, twin_lidar="sideways"))  # type: ignore[arg-type]
+
+
 def test_random_sensor_varies_across_seeds():
     styles = {sample_sensor(np.random.default_rng(i), SimConfig()).style for i in range(40)}
     heights = {round(sample_sensor(np.random.default_rng(i), SimConfig()).mount_height, 3) for i in range(10)}
@@ -258,3 +280,33 @@ def test_structure_detail_flag_takes_one_amount_or_one_per_world(capsys):
         "/nonexistent/n",
     ]
     assert main(argv) == 2 and "(2)" in capsys.readouterr().err
+    for flag, bad, why in (
+        ("--street-trees", "-1", "one amount >= 0"),
+        ("--twin-lidar", "sideways", "stacked or inverted"),
+        ("--twin-lidar", "stacked,inverted", "one per world of --sim training (1)"),
+    ):
+        assert main(["train", flag, bad, "--steps", "1", "--out", "/nonexistent/never"]) == 2
+        assert why in capsys.readouterr().err, (flag, bad)
+
+
+def test_street_trees_are_off_by_default_and_add_crowns_that_stay_out_of_labelled_boxes():
+    """SimConfig.street_trees: rows of porous crowns along the sidewalks. Off by default (the pinned simulated
+    metrics guard the base world); on, the crowns add many leaf clumps, and no clutter return falls inside a
+    labelled box (crowns start above pedestrians and hang at most 0.5 m over the road)."""
+    from fsd.sim.simulate import points_in_boxes
+
+    assert SimConfig().street_trees == 0.0 and SimConfig.native().street_trees == 0.0
+    assert SimConfig().building_height_m == (3.0, 25.0) and SimConfig().building_setback_m == (0.5, 6.0)
+    base = replace(SimConfig.native(), structure_detail=1.0)
+    spheres, stray = [], 0
+    for trees in (0.0, 1.0):
+        n = 0
+        for seed in range(3):
+            r = simulate(seed, replace(base, street_trees=trees))
+            n += len(r.scene.prims.sph_radius)
+            if trees:
+                inside = points_in_boxes(r.frame.points, r.frame.boxes)  # [N, M]
+                stray += int((inside & (r.owner[:, None] == -1)).sum())
+        spheres.append(n)
+    assert spheres[1] > 2 * spheres[0]
+    assert stray <= 3  # a mixed pixel at a box's edge at most
