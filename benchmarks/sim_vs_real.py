@@ -3,9 +3,11 @@
 For the simulator's training preset (and --preset benchmark, or "native": the training preset without its
 ray cap) and for each real set of the real-data folder (KITTI, nuScenes, AV2, AV1; all canonical frames;
 --real-data DIR, else $FSD_REAL_DATA), prints per set: points per frame, the 99th percentile of the BEV range,
-the share of points more than 2 m above the ground, the median points on labelled objects 15-25 m away
-(vehicles and pedestrians; every labelled object there, occluded ones included) and, with --checkpoint, the
-share of points the detector segments as foreground (any class over its grouping threshold).
+the share of points more than 2 m above the ground and of those less than 0.3 m above it (mostly the ground
+itself), the median points on labelled objects 15-25 m away (vehicles and pedestrians; every labelled object
+there, occluded ones included) and, with --checkpoint, the share of points the detector segments as foreground
+(any class over its grouping threshold). Simulated presets take +EXTRA parts (EXTRAS) that switch on one change
+of the world each.
 
     .venv/bin/python benchmarks/sim_vs_real.py [--sim-frames 20] [--checkpoint fsd/weights/cpu.pt] [--json out.json]
 """
@@ -42,13 +44,14 @@ PED = CLASS_NAMES.index("pedestrian")
 
 def frame_stats(frames: list[Frame]) -> dict[str, Any]:
     """The statistics of a list of canonical frames."""
-    counts, p99, high, veh, ped = [], [], [], [], []
+    counts, p99, high, low, veh, ped = [], [], [], [], [], []
     for f in frames:
         xyz = np.asarray(f.points[:, :3], np.float64)
         rng = np.hypot(xyz[:, 0], xyz[:, 1])
         counts.append(len(xyz))
         p99.append(float(np.percentile(rng, 99)) if len(rng) else 0.0)
         high.append(float((xyz[:, 2] > 2.0).mean()) if len(xyz) else 0.0)
+        low.append(float((xyz[:, 2] < 0.3).mean()) if len(xyz) else 0.0)
         if f.num_points is None or not len(f.boxes):
             continue
         dist = np.hypot(f.boxes[:, 0], f.boxes[:, 1])
@@ -60,6 +63,7 @@ def frame_stats(frames: list[Frame]) -> dict[str, Any]:
         "points_per_frame": float(np.median(counts)) if counts else 0.0,
         "range_p99_m": float(np.median(p99)) if p99 else 0.0,
         "share_above_2m": float(np.median(high)) if high else 0.0,
+        "share_below_0_3m": float(np.median(low)) if low else 0.0,
         "vehicle_points_15_25m": float(np.median(veh)) if veh else None,
         "vehicles_15_25m": len(veh),
         "pedestrian_points_15_25m": float(np.median(ped)) if ped else None,
@@ -136,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         from fsd.detector import load_detector
 
         detector = load_detector(args.checkpoint)
-    cols = ["set", "frames", "points/frame", "range p99 (m)", "points > 2 m", "vehicle pts 15-25 m (n)",
+    cols = ["set", "frames", "points/frame", "range p99 (m)", "points > 2 m", "points < 0.3 m", "vehicle pts 15-25 m (n)",
             "pedestrian pts 15-25 m (n)"] + (["foreground share"] if detector else [])  # fmt: skip
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
@@ -151,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             return "-" if v is None else f"{v:.0f} ({n})"
 
         cells = [name, str(s["frames"]), f"{s['points_per_frame']:.0f}", f"{s['range_p99_m']:.0f}",
-                 f"{100 * s['share_above_2m']:.0f}%", num(s["vehicle_points_15_25m"], s["vehicles_15_25m"]),
+                 f"{100 * s['share_above_2m']:.0f}%", f"{100 * s['share_below_0_3m']:.0f}%", num(s["vehicle_points_15_25m"], s["vehicles_15_25m"]),
                  num(s["pedestrian_points_15_25m"], s["pedestrians_15_25m"])]  # fmt: skip
         if detector is not None:
             cells.append(f"{100 * s['foreground_share']:.0f}%")

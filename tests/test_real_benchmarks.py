@@ -31,6 +31,7 @@ def test_frame_stats_counts_what_it_says():
     s = frame_stats([_frame()])
     assert s["points_per_frame"] == 1000
     assert s["share_above_2m"] == pytest.approx(1 / 3, abs=0.05)
+    assert s["share_below_0_3m"] == pytest.approx(0.1, abs=0.03)
     assert (s["vehicle_points_15_25m"], s["vehicles_15_25m"]) == (120, 1)  # the 60 m car is outside 15-25 m
     assert (s["pedestrian_points_15_25m"], s["pedestrians_15_25m"]) == (40, 1)
 
