@@ -1,7 +1,7 @@
 """Choose a training run's checkpoint on a REAL validation split (never on test or fixture frames).
 
 Evaluates every step_NNNNNN.pt a run kept (`fsd train --keep-checkpoints`) with `fsd eval` on --data (results
-cached beside each checkpoint as step_NNNNNN_<split kind>.json), prints one row per checkpoint (centre AP per
+cached beside each checkpoint as step_NNNNNN_<split kind>.json, keyed by the file's sha256 and --data), prints one row per checkpoint (centre AP per
 class group, false positives per frame at the checkpoint's reporting threshold) and the chosen one: the
 highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out) among the
 checkpoints whose false positives per frame stay within --max-fp (decide it before the run; default: no limit).
@@ -17,6 +17,7 @@ checkpoints (benchmarks/average_checkpoints.py).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -38,6 +39,15 @@ def kept_checkpoints(run: str | Path, max_step: int | None = None, every: int | 
         if (max_step is None or step <= max_step) and (every is None or step % every == 0):
             out.append(ckpt)
     return out
+
+
+def cache_path(run: Path, ckpt: Path, kind: str, digest: str) -> Path:
+    """Where a checkpoint's result is cached: beside a run's own checkpoint, in the run folder for an --extra
+    one (never beside a file of the repository). A cached result is used only for the same file content
+    (sha256) and --data."""
+    if ckpt.parent.resolve() == run.resolve():
+        return ckpt.with_name(f"{ckpt.stem}_{kind}.json")
+    return run / f"extra_{ckpt.stem}_{digest[:12]}_{kind}.json"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,11 +93,14 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.run}: no step_*.pt (train with --keep-checkpoints)")
     rows = []
     for ckpt in ckpts:
-        cache = ckpt.with_name(f"{ckpt.stem}_{kind}.json")
-        if cache.exists():
-            result = json.loads(cache.read_text())
+        digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+        cache = cache_path(Path(args.run), ckpt, kind, digest)
+        cached = json.loads(cache.read_text()) if cache.exists() else {}
+        if cached.get("sha256") == digest and cached.get("data") == args.data:
+            result = cached
         else:
             result, _ = run_eval(str(ckpt), args.data, None, stability=False)
+            result = {**result, "sha256": digest, "data": args.data}
             cache.write_text(json.dumps(result, indent=2) + "\n")
         rows.append((ckpt, result["real"]))
     eligible = [r for r in rows if args.max_fp is None or r[1]["fp_per_frame"] <= args.max_fp]

@@ -60,13 +60,18 @@ def test_sim_vs_real_prints_a_row_per_source(capsys, tmp_path):
 
 
 def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_path, capsys):
+    import hashlib
     import json
 
+    from benchmarks.choose_checkpoint import cache_path
     from benchmarks.choose_checkpoint import main as choose
 
-    def real(vehicle, pedestrian, fp):
+    empty = hashlib.sha256(b"").hexdigest()  # every checkpoint file below is empty: never loaded
+
+    def real(vehicle, pedestrian, fp, digest=empty):
         groups = {"vehicle": {"ap": vehicle}, "pedestrian": {"ap": pedestrian}, "cyclist": {"ap": None}}
-        return {"real": {"groups": groups, "fp_per_frame": fp, "score_thresh": 0.3}}
+        result = {"groups": groups, "fp_per_frame": fp, "score_thresh": 0.3}
+        return {"real": result, "sha256": digest, "data": "av1-val:x"}
 
     for step, (v, p, fp) in {1: (0.9, 0.2, 1.0), 2: (0.8, 0.5, 2.0), 3: (0.95, 0.3, 1.0)}.items():
         (tmp_path / f"step_{step:06d}.pt").write_bytes(b"")  # cached results below: never loaded
@@ -82,9 +87,18 @@ def test_choose_checkpoint_picks_the_best_mean_of_vehicle_and_pedestrian_ap(tmp_
     )  # --extra: a checkpoint outside the run's step_*.pt joins the choice
     extra.parent.mkdir()
     extra.write_bytes(b"")
-    extra.with_name("avg_av1-val.json").write_text(json.dumps(real(0.95, 0.6, 1.0)))
+    cache = cache_path(tmp_path, extra, "av1-val", empty)
+    assert cache.parent == tmp_path  # an --extra checkpoint's result is cached in the run folder
+    cache.write_text(json.dumps(real(0.95, 0.6, 1.0)))
     assert choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--extra", str(extra)]) == 0
     assert capsys.readouterr().out.strip().endswith("avg.pt")
+    assert not list(extra.parent.glob("*.json"))
+    # a cached result of other file content or another split is not used: the empty file is then loaded
+    for stale in (real(0.95, 0.6, 1.0, digest="0" * 64), {**real(0.95, 0.6, 1.0), "data": "av1-val:y"}):
+        cache.write_text(json.dumps(stale))
+        with pytest.raises(Exception):  # noqa: B017 - torch cannot load an empty checkpoint
+            choose(["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--extra", str(extra)])
+    cache.unlink()
     # a run stopped at step 2, or its checkpoints at every second step only: step 3 is not a candidate
     base = ["--run", str(tmp_path), "--data", "av1-val:x", "--print-path", "--max-fp", "1.5"]
     assert choose([*base, "--max-step", "2"]) == 0
