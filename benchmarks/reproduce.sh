@@ -243,4 +243,40 @@ if [ "$STUDIES" = 1 ]; then
   run $BIN/fsd eval --checkpoint "$DETAIL" --precision fp32 --data sim:test --frames 200
   run $BIN/python benchmarks/sim_vs_real.py --presets training,training+detail,native,native+detail --sim-frames 20 \
     --sets av1-val,av2 --real-data "$REAL" --json docs/metrics/sim_vs_real_detail.json
+  # S.6 The structure detail on the native half only, with S.3's stage-2 sample, and the dense counterpart under
+  #     the same recipe from its stage-3 weights (docs/TRAINING.md, "The native-half structure-detail fine-tune");
+  #     S.7 the same with the native half's twin lidar inverted and street trees along its sidewalks (evidence).
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim mixed --structure-detail 0,1 --train-proposals 256 \
+    --gt-jitter-copies 4 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 65 \
+    --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_native_detail"
+  run $BIN/fsd train --init benchmarks/weights/dense_cpu_mixed.pt --sim mixed --structure-detail 0,1 \
+    --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 65 --threads 1 \
+    --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_dense_native_detail"
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim mixed --structure-detail 0,1 --street-trees 0,1 \
+    --twin-lidar inverted --train-proposals 256 --gt-jitter-copies 4 --data "sim+av1-train:$AV1" --real-share 0.4 \
+    --trans-xy 3 --steps 2500 --lr 3e-4 --seed 65 --threads 1 --ckpt-every 250 --keep-checkpoints \
+    --out "$RUNS/study_twin_trees"
+  for study in study_native_detail study_dense_native_detail; do
+    run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/$study" --last 3 --out "$RUNS/$study/avg_last3.pt"
+  done
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native_detail" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/study_native_detail/avg_last3.pt,fsd/weights/cpu.pt" --max-fp 1.5
+  pick NATIVE_DETAIL "$RUNS/study_native_detail/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native_detail" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/study_native_detail/avg_last3.pt" --max-fp 1.5 --print-path
+  pick DENSE_DETAIL "$RUNS/study_dense_native_detail/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_dense_native_detail" --data "av1-val:$AV1" \
+    --every 500 --extra "$RUNS/study_dense_native_detail/avg_last3.pt" --print-path
+  for ck in "$NATIVE_DETAIL" fsd/weights/cpu.pt; do
+    run $BIN/python benchmarks/tune_real.py --checkpoint "$ck" --data "av1-val:$AV1" \
+      --only "shipped,local k8,local k8 rois300" --report 0.4
+  done
+  run $BIN/fsd eval --checkpoint "$NATIVE_DETAIL" --precision fp32 --data sim:test --frames 200
+  run $BIN/fsd eval --checkpoint "$DENSE_DETAIL" --data sim:test --frames 200
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$NATIVE_DETAIL,$DENSE_DETAIL" --threads 1 --real-data "$REAL"
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_twin_trees" --data "av1-val:$AV1" --every 500 \
+    --max-step 1500
+  run $BIN/python benchmarks/sim_vs_real.py --presets native+detail,native+detail+inverted,native+detail+inverted+trees,native+detail+inverted+trees+city \
+    --sim-frames 20 --sensor vlp32x2 --sets av1-val,av2,kitti,nuscenes --real-data "$REAL" \
+    --json docs/metrics/sim_vs_real_twin.json
 fi
