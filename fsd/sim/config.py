@@ -99,8 +99,8 @@ class SimConfig:
     # how often shop fronts, balconies and mixed pixels occur. 0 turns it off and leaves every frame of the
     # base world bit-identical.
     structure_detail: float = 0.0
-    # Street trees (tall structure over the street, which real frames have far more of: a real frame has 41-47%
-    # of its points more than 2 m up, the base world 14-16%): a row of trees along every sidewalk, buildings
+    # Street trees (tall structure over the street, which real streets have far more of: Argoverse frames have
+    # 41-47% of their points more than 2 m up, the base world 14-20%): a row of trees along every sidewalk, buildings
     # behind it or not, porous crowns from 2.5-4.5 m up spreading over the sidewalk; the value scales how densely
     # they stand (1: one every 7-16 m per side). 0 turns them off and leaves every frame bit-identical.
     street_trees: float = 0.0

@@ -108,12 +108,10 @@ def sample_sensor(rng: np.random.Generator, cfg: SimConfig) -> SensorSetup:
         style = STYLES[int(rng.choice(len(probs), p=probs / probs.sum()))]
     else:
         style = cfg.sensor
-    if style == "vlp32x2" and cfg.twin_lidar == "inverted":
-        table = np.deg2rad(VLP32X2_INVERTED_ELEVATIONS_DEG)
-    elif style == "vlp32x2" and cfg.twin_lidar != "stacked":
+    if cfg.twin_lidar not in ("stacked", "inverted"):
         raise ValueError(f"twin_lidar {cfg.twin_lidar!r}: expected 'stacked' or 'inverted'")
-    else:
-        table = np.deg2rad(_TABLES[style])
+    inverted = style == "vlp32x2" and cfg.twin_lidar == "inverted"
+    table = np.deg2rad(VLP32X2_INVERTED_ELEVATIONS_DEG if inverted else _TABLES[style])
     elevations = np.sort(table + rng.normal(0.0, np.deg2rad(cfg.elevation_jitter_deg), len(table)))
     lo, hi = cfg.azimuth_steps if cfg.azimuth_steps is not None else _AZIMUTH_STEPS[style]
     steps = int(rng.integers(lo, hi + 1)) * rng.uniform(*cfg.density_scale)

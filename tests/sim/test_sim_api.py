@@ -116,6 +116,8 @@ def test_inverted_twin_lidar_looks_up_to_25_degrees_and_keeps_the_draws():
     assert hi[2] + hi[3] > hi[0] + hi[1]  # more returns from high structure
     with pytest.raises(ValueError, match="twin_lidar"):
         sample_sensor(np.random.default_rng(0), replace(stacked, twin_lidar="sideways"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="twin_lidar"):  # checked whatever the style
+        sample_sensor(np.random.default_rng(0), SimConfig(twin_lidar="sideways"))  # type: ignore[arg-type]
 
 
 def test_random_sensor_varies_across_seeds():
