@@ -1,8 +1,9 @@
 """Choose a training run's checkpoint on a REAL validation split (never on test or fixture frames).
 
 Evaluates every step_NNNNNN.pt a run kept (`fsd train --keep-checkpoints`) with `fsd eval` on --data (results
-cached beside each checkpoint as step_NNNNNN_<split kind>.json, keyed by the file's sha256 and --data), prints one row per checkpoint (centre AP per
-class group, false positives per frame at the checkpoint's reporting threshold) and the chosen one: the
+cached beside each checkpoint as step_NNNNNN_<split kind>.json, keyed by the file's sha256 and --data), prints
+one row per checkpoint (centre AP per class group, false positives per frame at the checkpoint's reporting
+threshold) and the chosen one: the
 highest mean of the vehicle and pedestrian APs (groups without labels in the split are left out) among the
 checkpoints whose false positives per frame stay within --max-fp (decide it before the run; default: no limit).
 --extra adds other checkpoints to the table and the choice, e.g. the run's average of its last kept

@@ -102,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         default="training,native",
         help="comma list: training, native, benchmark, each with optional +EXTRA parts (EXTRAS: detail, "
         "structure_detail 1; trees, street_trees 1; city, taller buildings closer to the sidewalk; inverted, "
-        "twin_lidar inverted), e.g. "
-        "native+detail+trees",
+        "twin_lidar inverted), e.g. native+detail+trees",
     )
     p.add_argument(
         "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"

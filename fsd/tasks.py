@@ -30,23 +30,39 @@ from fsd.sim.simulate import simulate
 from fsd.structures import CLASS_NAMES, score_thresholds
 
 
-def _per_world(sim_cfgs: list, field: str, value: str | None, sim_name: str) -> list:
-    """sim_cfgs with SimConfig.<field> set from a flag's value: one amount >= 0 for every world, or one per
-    world (comma-separated); None leaves them as they are."""
+def _amount(token: str) -> float:
+    """One world's amount of a simulator flag: a number >= 0."""
+    value = float(token)
+    if value < 0:
+        raise ValueError(token)
+    return value
+
+
+def _twin(token: str) -> str:
+    """One world's twin-lidar mount."""
+    if token not in ("stacked", "inverted"):
+        raise ValueError(token)
+    return token
+
+
+def _per_world(
+    sim_cfgs: list, field: str, value: str | None, sim_name: str, parse=_amount, what="one amount >= 0"
+):
+    """sim_cfgs with SimConfig.<field> set from a flag's value: one value for every world, or one per world
+    (comma-separated), each read by parse (which raises ValueError; `what` names what it accepts); None leaves
+    them as they are."""
     if value is None:
         return sim_cfgs
     flag = "--" + field.replace("_", "-")
     try:
-        amounts = [float(v) for v in str(value).split(",")]
+        values = [parse(v) for v in str(value).split(",")]
     except ValueError:
-        raise SystemExit(f"{flag} {value!r}: expected a number or one per world") from None
-    if len(amounts) == 1:
-        amounts *= len(sim_cfgs)
-    if len(amounts) != len(sim_cfgs) or min(amounts) < 0:
-        raise SystemExit(
-            f"{flag} {value}: one amount >= 0, or one per world of --sim {sim_name} ({len(sim_cfgs)})"
-        )
-    return [replace(c, **{field: a}) for c, a in zip(sim_cfgs, amounts, strict=True)]
+        raise SystemExit(f"{flag} {value!r}: expected {what}, or one per world") from None
+    if len(values) == 1:
+        values *= len(sim_cfgs)
+    if len(values) != len(sim_cfgs):
+        raise SystemExit(f"{flag} {value}: {what}, or one per world of --sim {sim_name} ({len(sim_cfgs)})")
+    return [replace(c, **{field: v}) for c, v in zip(sim_cfgs, values, strict=True)]
 
 
 def run_train(args):
@@ -140,16 +156,9 @@ def run_train(args):
     clutter_used = [c.street_clutter for c in sim_cfgs]
     for flag in ("structure_detail", "street_trees"):
         sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)
-    twin = getattr(args, "twin_lidar", None)
-    if twin is not None:
-        kinds = str(twin).split(",")
-        kinds = kinds * len(sim_cfgs) if len(kinds) == 1 else kinds
-        if len(kinds) != len(sim_cfgs) or not set(kinds) <= {"stacked", "inverted"}:
-            raise SystemExit(
-                f"--twin-lidar {twin}: stacked or inverted, or one per world of --sim {sim_name} "
-                f"({len(sim_cfgs)})"
-            )
-        sim_cfgs = [replace(c, twin_lidar=k) for c, k in zip(sim_cfgs, kinds, strict=True)]
+    sim_cfgs = _per_world(
+        sim_cfgs, "twin_lidar", getattr(args, "twin_lidar", None), sim_name, _twin, "stacked or inverted"
+    )
     tcfg = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
