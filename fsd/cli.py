@@ -115,11 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--sim",
-        choices=["training", "native", "mixed"],
         default="training",
         help="simulated training world: training (small frames: rays capped at 45k, 60 m, no street clutter), "
         "native (each sensor style at its native resolution, rays to 120 m, objects to 80 m, street clutter on, "
-        "twin VLP-32C style; SimConfig.native) or mixed (half of each, different scenes). Default: training",
+        "twin VLP-32C style; SimConfig.native), mixed (half of each, different scenes) or a comma-separated list "
+        "of those two (e.g. training,training,native: a third each, so that the per-world flags can give two "
+        "capped worlds different amounts). Default: training",
     )
     tr.add_argument(
         "--street-clutter",

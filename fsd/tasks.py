@@ -65,6 +65,19 @@ def _per_world(
     return [replace(c, **{field: v}) for c, v in zip(sim_cfgs, values, strict=True)]
 
 
+def sim_worlds(sim_name: str) -> list[str]:
+    """The simulated worlds of `fsd train --sim`: training, native, mixed (training,native) or a comma-separated
+    list of training and native, each world taking an equal share of the simulated frames in turn."""
+    names = [n.strip() for n in sim_name.split(",")]
+    if names == ["mixed"]:
+        return ["training", "native"]
+    if not names or any(n not in ("training", "native") for n in names):
+        raise SystemExit(
+            f"--sim {sim_name!r}: expected training, native, mixed or a comma-separated list of training and native"
+        )
+    return names
+
+
 def run_train(args):
     """`fsd train`: train a preset on simulated data; returns the final checkpoint path."""
     from fsd.train import TrainConfig, train  # torch
@@ -145,14 +158,13 @@ def run_train(args):
     if tilt_deg < 0:
         raise SystemExit(f"--tilt-deg {tilt_deg}: must be >= 0")
     sim_name = getattr(args, "sim", "training") or "training"
-    if sim_name not in ("training", "native", "mixed"):
-        raise SystemExit(f"--sim {sim_name!r}: expected training, native or mixed")
-    worlds = {"training": [SimConfig.training()], "native": [SimConfig.native()]}
-    worlds["mixed"] = worlds["training"] + worlds["native"]
+    world_names = sim_worlds(sim_name)
     clutter = getattr(args, "street_clutter", None)
     if clutter is not None and clutter < 0:
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
-    sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in worlds[sim_name]]
+    base = {"training": SimConfig.training, "native": SimConfig.native}
+    sim_cfgs = [base[w]() for w in world_names]
+    sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in sim_cfgs]
     clutter_used = [c.street_clutter for c in sim_cfgs]
     for flag in ("structure_detail", "street_trees"):
         sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)

@@ -256,3 +256,20 @@ def test_mixed_sim_source_alternates_worlds_by_index():
     assert torch.equal(torch.as_tensor(mixed(0, rng).points), torch.as_tensor(a.frame(0).points))
     assert torch.equal(torch.as_tensor(mixed(1, rng).points), torch.as_tensor(b.frame(1).points))
     assert len(a.frame(0).points) <= 2000 < len(b.frame(1).points)
+    c = SimTrainSource(3, replace(SIM, max_rays=1000), augment=False)
+    three = AlternatingSimSource(a, b, c)  # `--sim training,native,training`: world i mod 3
+    for i, world in ((0, a), (1, b), (2, c)):
+        assert torch.equal(torch.as_tensor(three(i, rng).points), torch.as_tensor(world.frame(i).points))
+    with pytest.raises(ValueError, match="at least two worlds"):
+        AlternatingSimSource(a)
+
+
+def test_sim_worlds_reads_names_and_lists():
+    from fsd.tasks import sim_worlds
+
+    assert sim_worlds("mixed") == ["training", "native"]
+    assert sim_worlds("native") == ["native"]
+    assert sim_worlds("training, training,native") == ["training", "training", "native"]
+    for bad in ("mixed,native", "", "dense"):
+        with pytest.raises(SystemExit, match="comma-separated list"):
+            sim_worlds(bad)

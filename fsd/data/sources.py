@@ -53,20 +53,22 @@ class SimTrainSource:
 
 
 class AlternatingSimSource:
-    """frame_source(index, rng) over two simulated worlds: even pool indices from `even`, odd ones from `odd`.
+    """frame_source(index, rng) over several simulated worlds in turn: pool index i from world i mod n.
 
     `fsd train --sim mixed` uses it to keep the capped training world (sparse sensors, the simulated test split's
     world) beside the native-resolution one, half and half, with different scenes in each (index i of one world is
-    never drawn beside index i of the other). Both sources keep their own ground-truth database.
+    never drawn beside index i of another); `--sim training,training,native` gives each of three worlds a third.
+    Every source keeps its own ground-truth database.
     """
 
-    def __init__(self, even: SimTrainSource, odd: SimTrainSource) -> None:
-        self.even = even
-        self.odd = odd
-        self.augment_cfg = even.augment_cfg
+    def __init__(self, *worlds: SimTrainSource) -> None:
+        if len(worlds) < 2:
+            raise ValueError(f"AlternatingSimSource needs at least two worlds, got {len(worlds)}")
+        self.worlds = worlds
+        self.augment_cfg = worlds[0].augment_cfg
 
     def __call__(self, index: int, rng: np.random.Generator) -> Frame:
-        return (self.odd if index % 2 else self.even)(index, rng)
+        return self.worlds[index % len(self.worlds)](index, rng)
 
 
 class MixedTrainSource:

@@ -282,6 +282,10 @@ def test_structure_detail_flag_takes_one_amount_or_one_per_world(capsys):
         "/nonexistent/n",
     ]
     assert main(argv) == 2 and "(2)" in capsys.readouterr().err
+    argv[2], argv[4] = "training,training,native", "0,1"
+    assert main(argv) == 2 and "of --sim training,training,native (3)" in capsys.readouterr().err
+    argv[2] = "training,dense"
+    assert main(argv) == 2 and "a comma-separated list of training and native" in capsys.readouterr().err
     for flag, bad, why in (
         ("--street-trees", "-1", "one amount >= 0"),
         ("--twin-lidar", "sideways", "stacked or inverted"),
