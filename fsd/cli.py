@@ -146,6 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
         "world, or one per world (with --sim mixed: training,native)",
     )
     tr.add_argument(
+        "--pedestrian-variety",
+        default=None,
+        help="simulator: children, carried bags and backpacks, groups of 2-4 pedestrians and people at the walls "
+        "(SimConfig.pedestrian_variety; 0: off, the default; 1: about 2 groups and 2 people at the walls per "
+        "frame): one amount for every world, or one per world",
+    )
+    tr.add_argument(
         "--twin-lidar",
         default=None,
         help="simulator: how the twin VLP-32C style mounts its second sensor (SimConfig.twin_lidar): stacked "

@@ -166,7 +166,7 @@ def run_train(args):
     sim_cfgs = [base[w]() for w in world_names]
     sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in sim_cfgs]
     clutter_used = [c.street_clutter for c in sim_cfgs]
-    for flag in ("structure_detail", "street_trees"):
+    for flag in ("structure_detail", "street_trees", "pedestrian_variety"):
         sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)
     sim_cfgs = _per_world(
         sim_cfgs, "twin_lidar", getattr(args, "twin_lidar", None), sim_name, _twin, "stacked or inverted"
@@ -193,6 +193,7 @@ def run_train(args):
             "street_clutter": clutter_used[0] if len(clutter_used) == 1 else clutter_used,
             "structure_detail": [c.structure_detail for c in sim_cfgs],
             "street_trees": [c.street_trees for c in sim_cfgs],
+            "pedestrian_variety": [c.pedestrian_variety for c in sim_cfgs],
             "twin_lidar": [c.twin_lidar for c in sim_cfgs],
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,

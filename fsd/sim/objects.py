@@ -122,12 +122,16 @@ def bus(rng: np.random.Generator, articulated: bool = False, glass_drop: float =
     return (ln, w, h), parts
 
 
-def pedestrian(rng: np.random.Generator) -> Model:
+def pedestrian(rng: np.random.Generator, variety: bool = False) -> Model:
     """Pedestrian: two legs and two arms (cylinders), a torso box and a head sphere.
 
-    l 0.5-0.9 (stride), w 0.5-0.8, h 1.5-1.9.
+    l 0.5-0.9 (stride), w 0.5-0.8, h 1.5-1.9. With variety (SimConfig.pedestrian_variety), one in six is a child
+    (h 1.0-1.45) and the others span 1.5-1.95 m, and each may carry a backpack or a bag in one hand or hold a
+    phone up; everything stays inside the (l, w, h) box, and variety off draws exactly as before.
     """
     ln, w, h = rng.uniform(0.5, 0.9), rng.uniform(0.5, 0.8), rng.uniform(1.5, 1.9)
+    if variety:
+        h = rng.uniform(1.0, 1.45) if rng.uniform() < 1 / 6 else rng.uniform(1.5, 1.95)
     cloth, skin = rng.uniform(0.1, 0.6), rng.uniform(0.2, 0.5)
     leg_r = rng.uniform(0.07, 0.1)
     hip, shoulder = 0.48 * h, 0.82 * h
@@ -146,6 +150,18 @@ def pedestrian(rng: np.random.Generator) -> Model:
         ("cyl", 0.0, 0.0, 0.05, shoulder, h - 2 * head_r + 0.02, skin),
         ("sph", 0.0, 0.0, h - head_r, head_r, skin),
     ]
+    if variety:
+        carry = rng.uniform(0.1, 0.6)
+        if rng.uniform() < 0.25:  # a backpack behind the torso
+            depth = min(0.15, ln / 2 - torso_hx - 0.01)
+            parts.append(_box(-torso_hx - depth, -torso_hx, -0.15, 0.15, 0.6 * h, 0.92 * shoulder, carry))
+        if rng.uniform() < 0.2:  # a bag in one hand, beside the hip
+            y0, y1 = arm_y - 0.04, min(arm_y + 0.1, w / 2 - 0.01)
+            parts.append(_box(-0.15, 0.15, y0, y1, 0.3 * h, 0.48 * h, carry))
+        elif rng.uniform() < 0.15:  # a forearm raised in front of the chest (a phone)
+            parts.append(
+                ("cyl", min(0.14, ln / 2 - arm_r - 0.01), arm_y * 0.6, arm_r, 0.62 * h, 0.8 * h, skin)
+            )
     return (ln, w, h), parts
 
 

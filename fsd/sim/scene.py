@@ -420,6 +420,32 @@ def _place_street_trees(lay: _Layout, amount: float) -> None:
             u += rng.uniform(7.0, 16.0) / amount
 
 
+def _place_pedestrian_groups(lay: _Layout, amount: float) -> None:
+    """SimConfig.pedestrian_variety: groups of 2-4 pedestrians on a sidewalk, side by side across it (0.6-1.0 m
+    apart) or one behind another along it (0.8-1.4 m), facing about the same way; and pedestrians standing or
+    walking at the sidewalk's outer edge, against a facade where one stands (a spot that overlaps the building is
+    skipped). Both are the cases a per-point grouping finds hardest: neighbours whose votes must not merge, and
+    people whose points touch a wall's."""
+    rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
+    hw, sw = road.half_width, road.sidewalk
+    for _ in range(int(rng.poisson(2.0 * amount))):
+        side = rng.choice([-1.0, 1.0])
+        u, v = rng.uniform(-r, r), road.v_c + side * (hw + rng.uniform(0.4, 0.4 + sw / 3))
+        yaw = rng.choice([0.0, np.pi]) + rng.normal(0, 0.2)
+        across = rng.uniform() < 0.5
+        gap = rng.uniform(0.6, 1.0) if across else rng.uniform(0.8, 1.4)
+        for k in range(int(rng.integers(2, 5))):  # across: from the curb towards the buildings
+            du, dv = (rng.normal(0, 0.1), side * k * gap) if across else (k * gap, rng.normal(0, 0.1))
+            lay.place_road(
+                objects.pedestrian(rng, True), u + du, v + dv, yaw + rng.normal(0, 0.2), PEDESTRIAN, 0.02
+            )
+    for _ in range(int(rng.poisson(2.0 * amount))):
+        side = rng.choice([-1.0, 1.0])
+        u, v = rng.uniform(-r, r), road.v_c + side * (hw + sw + rng.uniform(-0.4, 0.8))
+        yaw = rng.choice([0.0, np.pi]) + rng.normal(0, 0.3) if rng.uniform() < 0.6 else side * np.pi / 2
+        lay.place_road(objects.pedestrian(rng, True), u, v, yaw, PEDESTRIAN, 0.05)
+
+
 def _bush(rng: np.random.Generator) -> objects.Model:
     size = rng.uniform(0.6, 2.5)
     parts: list = []
@@ -598,8 +624,9 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
                 u, v, yaw = _vehicle_pose(rng, road, r, model[0][1], modes)
                 if lay.place_road(model, u, v, yaw, owner, 0.4):
                     break
+    variety = cfg.pedestrian_variety > 0
     for _ in range(count(cfg.num_pedestrians)):
-        model = objects.pedestrian(rng)
+        model = objects.pedestrian(rng, variety)
         for _ in range(tries):
             mode = rng.uniform()
             side = rng.choice([-1.0, 1.0])
@@ -621,6 +648,8 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
                 yaw = rng.uniform(-np.pi, np.pi)
             if lay.place_road(model, u, v, yaw, PEDESTRIAN, 0.15):
                 break
+    if variety:
+        _place_pedestrian_groups(lay, cfg.pedestrian_variety)
     for _ in range(count(cfg.num_cyclists)):
         model = objects.cyclist(rng)
         for _ in range(tries):

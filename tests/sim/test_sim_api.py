@@ -288,6 +288,7 @@ def test_structure_detail_flag_takes_one_amount_or_one_per_world(capsys):
     assert main(argv) == 2 and "a comma-separated list of training and native" in capsys.readouterr().err
     for flag, bad, why in (
         ("--street-trees", "-1", "one amount >= 0"),
+        ("--pedestrian-variety", "-0.5", "one amount >= 0"),
         ("--twin-lidar", "sideways", "stacked or inverted"),
         ("--twin-lidar", "stacked,inverted", "one per world of --sim training (1)"),
     ):
@@ -316,3 +317,35 @@ def test_street_trees_are_off_by_default_and_add_crowns_that_stay_out_of_labelle
         spheres.append(n)
     assert spheres[1] > 2 * spheres[0]
     assert stray <= 3  # a mixed pixel at a box's edge at most
+
+
+def test_pedestrian_variety_is_off_by_default_and_adds_children_groups_and_carried_things_inside_the_boxes():
+    """SimConfig.pedestrian_variety: off, the base world's pedestrians are 1.5-1.9 m adults far apart; on, there
+    are more pedestrians, children among them, neighbours within 1.2 m (groups), and every return of a pedestrian
+    (backpacks, bags and raised arms included) lies inside its labelled box."""
+    from fsd.sim.simulate import points_in_boxes
+
+    assert SimConfig().pedestrian_variety == 0.0 and SimConfig.native().pedestrian_variety == 0.0
+    ped = CLASS_NAMES.index("pedestrian")
+    stats = []
+    for variety in (0.0, 1.0):
+        heights, close, outside, owned = [], 0, 0, 0
+        for seed in range(3):
+            r = simulate(seed, replace(SimConfig.native(), pedestrian_variety=variety))
+            is_ped = r.frame.labels == ped
+            boxes = r.frame.boxes[is_ped]
+            heights += list(boxes[:, 5])
+            d = np.linalg.norm(boxes[:, None, :2] - boxes[None, :, :2], axis=2) + 9 * np.eye(len(boxes))
+            close += int((d.min(axis=1) < 1.2).sum())
+            if variety:
+                inside = points_in_boxes(r.frame.points, r.frame.boxes)  # [N, M]
+                for j in np.nonzero(is_ped)[0]:
+                    mine = r.owner == j
+                    owned += int(mine.sum())
+                    outside += int((mine & ~inside[:, j]).sum())
+        stats.append((len(heights), min(heights), close))
+        if variety:
+            assert owned > 1000 and outside <= 0.02 * owned, (outside, owned)  # range noise at the edges only
+    (n_off, low_off, close_off), (n_on, low_on, close_on) = stats
+    assert low_off > 1.5 and low_on < 1.45  # the label box adds a few cm above the head
+    assert n_on > 1.5 * n_off and close_on >= close_off + 5
