@@ -513,15 +513,21 @@ def lost_reasons(a: Detections, b: Detections, score_thresh: float) -> dict[str,
     return out
 
 
-def stability(predict, frames: Sequence[Frame], base: Sequence[Detections], score_thresh: float) -> dict:
-    """Share of confident boxes kept after each STABILITY_MOTIONS change of the cloud, and why the others
-    were lost (lost_reasons, summed over frames).
+def stability(
+    predict,
+    frames: Sequence[Frame],
+    base: Sequence[Detections],
+    score_thresh: float,
+    motions: dict[str, tuple[float, float, float]] | None = None,
+) -> dict:
+    """Share of confident boxes kept after each change of the cloud in motions (default STABILITY_MOTIONS),
+    and why the others were lost (lost_reasons, summed over frames).
 
     predict: a list of point arrays -> a list of Detections (a Detector's predict); base: its output on the
     unchanged frames. Each moved cloud's boxes are moved back before they are compared.
     """
     out: dict[str, dict] = {}
-    for name, (dx, dy, dz) in STABILITY_MOTIONS.items():
+    for name, (dx, dy, dz) in (STABILITY_MOTIONS if motions is None else motions).items():
         kept, total, worst = 0, 0, 1.0
         lost = {"below_score": 0, "moved": 0, "vanished": 0}
         for frame, ref in zip(frames, base, strict=True):

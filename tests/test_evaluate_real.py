@@ -102,3 +102,33 @@ def test_lost_reasons_tell_a_score_drop_from_a_move_and_a_vanished_box():
     a = _det([_box(10, 0), _box(20, 0), _box(30, 0), _box(40, 0)], [0.9, 0.9, 0.9, 0.9], [CAR] * 4)
     b = _det([_box(10.05, 0), _box(20.1, 0), _box(30.5, 0)], [0.9, 0.2, 0.9], [CAR] * 3)
     assert lost_reasons(a, b, 0.3) == {"below_score": 1, "moved": 1, "vanished": 1}
+
+
+def test_stability_takes_other_motions_and_shift_noise_spreads_them_evenly():
+    """`stability(..., motions)`: the eight 4 cm shifts of benchmarks/shift_noise.py, each judged on its own. A box
+    snapped to a 1 m grid in x, from a cloud 2 cm short of a cell edge, jumps a metre for the shifts with a +x
+    part and stays for the others."""
+    import math
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from shift_noise import directions
+
+    motions = directions(0.04)
+    assert list(motions) == ["0deg", "45deg", "90deg", "135deg", "180deg", "225deg", "270deg", "315deg"]
+    assert all(math.isclose(math.hypot(dx, dy), 0.04) and dz == 0 for dx, dy, dz in motions.values())
+    assert motions["90deg"][0] == pytest.approx(0.0, abs=1e-12) and motions["180deg"][0] == pytest.approx(
+        -0.04
+    )
+    pts = np.array([[15.98, 4.4, 1.5, 0.0]], np.float32)
+    frames = [Frame(pts, np.zeros((0, 7), np.float32), np.zeros(0, np.int64))]
+
+    def snapped(clouds):
+        return [_det([[math.floor(c[0, 0]) + 0.5, c[0, 1], 1.5, 4, 2, 1.6, 0]], [0.9], [CAR]) for c in clouds]
+
+    out = stability(snapped, frames, snapped([pts]), 0.3, motions)
+    assert {m: out[m]["share"] for m in motions} == {
+        "0deg": 0.0, "45deg": 0.0, "90deg": 1.0, "135deg": 1.0,
+        "180deg": 1.0, "225deg": 1.0, "270deg": 1.0, "315deg": 0.0,
+    }  # fmt: skip
