@@ -274,9 +274,42 @@ if [ "$STUDIES" = 1 ]; then
   run $BIN/fsd eval --checkpoint "$NATIVE_DETAIL" --precision fp32 --data sim:test --frames 200
   run $BIN/fsd eval --checkpoint "$DENSE_DETAIL" --data sim:test --frames 200
   run $BIN/python benchmarks/real_frames.py --checkpoint "$NATIVE_DETAIL,$DENSE_DETAIL" --threads 1 --real-data "$REAL"
+  run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/study_twin_trees" --last 3 \
+    --out "$RUNS/study_twin_trees/avg_last3.pt"
   run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_twin_trees" --data "av1-val:$AV1" --every 500 \
-    --max-step 1500
+    --extra "$RUNS/study_twin_trees/avg_last3.pt" --max-fp 1.5
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$RUNS/study_twin_trees/step_002500.pt,$RUNS/study_native_detail/step_002500.pt" \
+    --sets kitti,nuscenes,av2 --threads 1 --real-data "$REAL"
+  run $BIN/fsd eval --checkpoint "$RUNS/study_twin_trees/step_002500.pt" --precision fp32 --data sim:test --frames 200
   run $BIN/python benchmarks/sim_vs_real.py --presets native+detail,native+detail+inverted,native+detail+inverted+trees,native+detail+inverted+trees+city \
     --sim-frames 20 --sensor vlp32x2 --sets av1-val,av2,kitti,nuscenes --real-data "$REAL" \
     --json docs/metrics/sim_vs_real_twin.json
+  # S.8 Three worlds (plain capped, capped with the structure detail, native with it) and the dense counterpart
+  #     under the same recipe (docs/TRAINING.md, "The three-world fine-tune"); the 4 cm row in eight directions;
+  #     the pedestrian variety's statistics.
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim training,training,native --structure-detail 0,1,1 \
+    --train-proposals 256 --gt-jitter-copies 4 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 \
+    --lr 3e-4 --seed 66 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_three_worlds"
+  run $BIN/fsd train --init benchmarks/weights/dense_cpu_mixed.pt --sim training,training,native \
+    --structure-detail 0,1,1 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 \
+    --seed 66 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_dense_three_worlds"
+  for study in study_three_worlds study_dense_three_worlds; do
+    run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/$study" --last 3 --out "$RUNS/$study/avg_last3.pt"
+  done
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_three_worlds" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/study_three_worlds/avg_last3.pt,fsd/weights/cpu.pt" --max-fp 1.5
+  pick THREE "$RUNS/study_three_worlds/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_three_worlds" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/study_three_worlds/avg_last3.pt" --max-fp 1.5 --print-path
+  pick DENSE_THREE "$RUNS/study_dense_three_worlds/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_dense_three_worlds" --data "av1-val:$AV1" \
+    --every 500 --extra "$RUNS/study_dense_three_worlds/avg_last3.pt" --print-path
+  run $BIN/python benchmarks/tune_real.py --checkpoint "$THREE" --data "av1-val:$AV1" --only shipped --report 0.4
+  run $BIN/fsd eval --checkpoint "$THREE" --precision fp32 --data sim:test --frames 200
+  run $BIN/fsd eval --checkpoint "$DENSE_THREE" --data sim:test --frames 200
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$THREE,$DENSE_THREE" --threads 1 --real-data "$REAL"
+  run $BIN/python benchmarks/shift_noise.py --checkpoint "fsd/weights/cpu.pt,$THREE,$RUNS/study_native_detail/step_002500.pt,$RUNS/study_native_detail/step_000500.pt,$RUNS/study_twin_trees/step_002500.pt" \
+    --data "av1-val:$AV1" --threads 1
+  run $BIN/python benchmarks/sim_vs_real.py --presets native+detail,native+detail+peds --sim-frames 20 --sensor vlp32x2 \
+    --sets av1-val --real-data "$REAL" --json docs/metrics/sim_vs_real_peds.json
 fi
