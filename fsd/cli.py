@@ -148,8 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--pedestrian-variety",
         default=None,
-        help="simulator: children, carried bags and backpacks, groups of 2-4 pedestrians and people at the walls "
-        "(SimConfig.pedestrian_variety; 0: off, the default; 1: about 2 groups and 2 people at the walls per "
+        help="simulator: children, carried bags and backpacks, groups of 2-4 pedestrians and people at the sidewalk's outer edge "
+        "(SimConfig.pedestrian_variety; 0: off, the default; 1: about 2 groups and 2 people at the sidewalk's outer edge per "
         "frame): one amount for every world, or one per world",
     )
     tr.add_argument(

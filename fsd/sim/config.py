@@ -107,7 +107,7 @@ class SimConfig:
     # Pedestrian variety (real sidewalks hold children, people carrying things, groups walking side by side and
     # people standing against the walls; the base world draws lone adults in the open): children one in six,
     # backpacks, bags and raised arms on everyone, plus about 2 x the value groups of 2-4 people 0.6-1.4 m apart
-    # and 2 x the value people at the building line. 0 turns it off and leaves every frame bit-identical.
+    # and 2 x the value people at the sidewalk's outer edge, in front of the buildings. 0 turns it off and leaves every frame bit-identical.
     pedestrian_variety: float = 0.0
     # Buildings along the road: height above the ground and setback behind the sidewalk, uniform ranges.
     building_height_m: Range = (3.0, 25.0)

@@ -423,9 +423,9 @@ def _place_street_trees(lay: _Layout, amount: float) -> None:
 def _place_pedestrian_groups(lay: _Layout, amount: float) -> None:
     """SimConfig.pedestrian_variety: groups of 2-4 pedestrians on a sidewalk, side by side across it (0.6-1.0 m
     apart) or one behind another along it (0.8-1.4 m), facing about the same way; and pedestrians standing or
-    walking at the sidewalk's outer edge, against a facade where one stands (a spot that overlaps the building is
-    skipped). Both are the cases a per-point grouping finds hardest: neighbours whose votes must not merge, and
-    people whose points touch a wall's."""
+    walking at the sidewalk's outer edge, in front of the buildings and against a facade that stands that close
+    (a spot that overlaps a building is skipped). Both are the cases a per-point grouping finds hardest:
+    neighbours whose votes must not merge, and people whose points touch a wall's."""
     rng, road, r = lay.rng, lay.road, lay.cfg.scene_range_m
     hw, sw = road.half_width, road.sidewalk
     for _ in range(int(rng.poisson(2.0 * amount))):
