@@ -69,6 +69,24 @@ pick() {
   printf -v "$var" '%s' "$out"
 }
 
+# choose_pair FSD_VAR DENSE_VAR FSD_STUDY DENSE_STUDY: a study run and its dense counterpart under the same recipe:
+# both averaged over their last three kept checkpoints, FSD's table beside the shipped weights, and each one's
+# av1-val choice (FSD's with at most 1.5 false positives per frame) into the variables.
+choose_pair() {
+  local study
+  for study in "$3" "$4"; do
+    run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/$study" --last 3 --out "$RUNS/$study/avg_last3.pt"
+  done
+  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/$3" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/$3/avg_last3.pt,fsd/weights/cpu.pt" --max-fp 1.5
+  pick "$1" "$RUNS/$3/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/$3" --data "av1-val:$AV1" --every 500 \
+    --extra "$RUNS/$3/avg_last3.pt" --max-fp 1.5 --print-path
+  pick "$2" "$RUNS/$4/step_CHOSEN.pt" \
+    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/$4" --data "av1-val:$AV1" \
+    --every 500 --extra "$RUNS/$4/avg_last3.pt" --print-path
+}
+
 run mkdir -p "$RUNS" docs/metrics
 
 # ---- Stage 1: simulated pre-training (docs/TRAINING.md, "The simulated recipe the fine-tune started from") ----
@@ -256,17 +274,7 @@ if [ "$STUDIES" = 1 ]; then
     --twin-lidar inverted --train-proposals 256 --gt-jitter-copies 4 --data "sim+av1-train:$AV1" --real-share 0.4 \
     --trans-xy 3 --steps 2500 --lr 3e-4 --seed 65 --threads 1 --ckpt-every 250 --keep-checkpoints \
     --out "$RUNS/study_twin_trees"
-  for study in study_native_detail study_dense_native_detail; do
-    run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/$study" --last 3 --out "$RUNS/$study/avg_last3.pt"
-  done
-  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native_detail" --data "av1-val:$AV1" --every 500 \
-    --extra "$RUNS/study_native_detail/avg_last3.pt,fsd/weights/cpu.pt" --max-fp 1.5
-  pick NATIVE_DETAIL "$RUNS/study_native_detail/step_CHOSEN.pt" \
-    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_native_detail" --data "av1-val:$AV1" --every 500 \
-    --extra "$RUNS/study_native_detail/avg_last3.pt" --max-fp 1.5 --print-path
-  pick DENSE_DETAIL "$RUNS/study_dense_native_detail/step_CHOSEN.pt" \
-    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_dense_native_detail" --data "av1-val:$AV1" \
-    --every 500 --extra "$RUNS/study_dense_native_detail/avg_last3.pt" --print-path
+  choose_pair NATIVE_DETAIL DENSE_DETAIL study_native_detail study_dense_native_detail
   for ck in "$NATIVE_DETAIL" fsd/weights/cpu.pt; do
     run $BIN/python benchmarks/tune_real.py --checkpoint "$ck" --data "av1-val:$AV1" \
       --only "shipped,local k8,local k8 rois300" --report 0.4
@@ -293,17 +301,7 @@ if [ "$STUDIES" = 1 ]; then
   run $BIN/fsd train --init benchmarks/weights/dense_cpu_mixed.pt --sim training,training,native \
     --structure-detail 0,1,1 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 \
     --seed 66 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_dense_three_worlds"
-  for study in study_three_worlds study_dense_three_worlds; do
-    run $BIN/python benchmarks/average_checkpoints.py --run "$RUNS/$study" --last 3 --out "$RUNS/$study/avg_last3.pt"
-  done
-  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_three_worlds" --data "av1-val:$AV1" --every 500 \
-    --extra "$RUNS/study_three_worlds/avg_last3.pt,fsd/weights/cpu.pt" --max-fp 1.5
-  pick THREE "$RUNS/study_three_worlds/step_CHOSEN.pt" \
-    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_three_worlds" --data "av1-val:$AV1" --every 500 \
-    --extra "$RUNS/study_three_worlds/avg_last3.pt" --max-fp 1.5 --print-path
-  pick DENSE_THREE "$RUNS/study_dense_three_worlds/step_CHOSEN.pt" \
-    $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_dense_three_worlds" --data "av1-val:$AV1" \
-    --every 500 --extra "$RUNS/study_dense_three_worlds/avg_last3.pt" --print-path
+  choose_pair THREE DENSE_THREE study_three_worlds study_dense_three_worlds
   run $BIN/python benchmarks/tune_real.py --checkpoint "$THREE" --data "av1-val:$AV1" --only shipped --report 0.4
   run $BIN/fsd eval --checkpoint "$THREE" --precision fp32 --data sim:test --frames 200
   run $BIN/fsd eval --checkpoint "$DENSE_THREE" --data sim:test --frames 200

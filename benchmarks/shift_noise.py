@@ -65,9 +65,12 @@ def main(argv: list[str] | None = None) -> int:
         score = args.score if args.score is not None else detector.model.cfg.test.report_thresh
         base = [detector.predict([f.points])[0] for f in frames]
         stab = stability(detector.predict, frames, base, score, motions)
-        shares = np.array([100 * stab[m]["share"] for m in motions if stab[m]["share"] is not None])
+        each = [stab[m]["share"] for m in motions]  # None: no box at that score in the unmoved frames
+        shares = np.array([100 * v for v in each if v is not None])
+        if not len(shares):
+            raise SystemExit(f"{path}: no box at score {score:g} on {data}")
         rows.append({"checkpoint": path, "score": score, "stability": stab})
-        cells = [path, f"{score:g}"] + [f"{v:.1f}%" for v in shares]
+        cells = [path, f"{score:g}"] + ["-" if v is None else f"{100 * v:.1f}%" for v in each]
         cells += [f"{shares.mean():.1f}%", f"{shares.std(ddof=1) if len(shares) > 1 else 0.0:.1f}",
                   f"{shares.min():.1f}-{shares.max():.1f}"]  # fmt: skip
         print("| " + " | ".join(cells) + " |", flush=True)

@@ -27,8 +27,9 @@ def candidates(base) -> dict[str, dict]:
     "nms_iou": InferenceConfig's; "max_proposals": CorrectionConfig's, stage 2's proposals per frame). "local": a
     fixed points-per-voxel cap and no binding frame caps; "window": attention groups cut per window
     (encoder.flat_block 1); "product": the final score sqrt(stage-1 score x predicted IoU) instead of the IoU
-    branch alone; "zclamp": points beyond the z bounds moved onto them; "min group N": groups of fewer than N foreground points dropped (GroupingConfig.min_group_points, per class; "min
-    vehicle group N": car, truck and bus only); "vehicle thr xS": car, truck and bus foreground thresholds x S."""
+    branch alone; "zclamp": points beyond the z bounds moved onto them; "min group N": groups of fewer than N
+    foreground points dropped (GroupingConfig.min_group_points, per class; "min vehicle group N": car, truck and
+    bus only); "vehicle thr xS": car, truck and bus foreground thresholds x S."""
     g = base.grouping
     local = {"fg_cap": "voxel", "fg_voxel_k": 8, "max_fg_per_class": 30000, "max_groups": 1000}
     official = tuple(min(t, 0.5) for t in g.score_thresh[:3]) + tuple(g.score_thresh[3:])

@@ -25,7 +25,7 @@ from fsd.data.readers import infer_format, load_split, read_frame
 from fsd.data.sources import AlternatingSimSource, MixedTrainSource, SimTrainSource, eval_frames
 from fsd.errors import UserError
 from fsd.sim import SimConfig
-from fsd.sim.config import SensorStyle
+from fsd.sim.config import TWIN_LIDAR_MOUNTS, SensorStyle
 from fsd.sim.simulate import simulate
 from fsd.structures import CLASS_NAMES, score_thresholds
 
@@ -40,7 +40,7 @@ def _amount(token: str) -> float:
 
 def _twin(token: str) -> str:
     """One world's twin-lidar mount."""
-    if token not in ("stacked", "inverted"):
+    if token not in TWIN_LIDAR_MOUNTS:
         raise ValueError(token)
     return token
 
@@ -71,7 +71,7 @@ def sim_worlds(sim_name: str) -> list[str]:
     names = [n.strip() for n in sim_name.split(",")]
     if names == ["mixed"]:
         return ["training", "native"]
-    if not names or any(n not in ("training", "native") for n in names):
+    if any(n not in ("training", "native") for n in names):
         raise SystemExit(
             f"--sim {sim_name!r}: expected training, native, mixed or a comma-separated list of training and native"
         )
@@ -162,9 +162,10 @@ def run_train(args):
     clutter = getattr(args, "street_clutter", None)
     if clutter is not None and clutter < 0:
         raise SystemExit(f"--street-clutter {clutter}: must be >= 0")
-    base = {"training": SimConfig.training, "native": SimConfig.native}
-    sim_cfgs = [base[w]() for w in world_names]
-    sim_cfgs = [c if clutter is None else replace(c, street_clutter=clutter) for c in sim_cfgs]
+    preset = {"training": SimConfig.training, "native": SimConfig.native}
+    sim_cfgs = [preset[w]() for w in world_names]
+    if clutter is not None:
+        sim_cfgs = [replace(c, street_clutter=clutter) for c in sim_cfgs]
     clutter_used = [c.street_clutter for c in sim_cfgs]
     for flag in ("structure_detail", "street_trees", "pedestrian_variety"):
         sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)

@@ -17,6 +17,10 @@ Range = tuple[float, float]
 IntRange = tuple[int, int]
 
 
+#: SimConfig.twin_lidar's values: how the twin VLP-32C style mounts its second sensor.
+TWIN_LIDAR_MOUNTS = ("stacked", "inverted")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Distributions behind one simulated frame (units: metres, degrees where named ``_deg``)."""

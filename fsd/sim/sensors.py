@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fsd.sim.config import SimConfig
+from fsd.sim.config import TWIN_LIDAR_MOUNTS, SimConfig
 
 #: VLP-32C-like elevation table (degrees): dense around the horizon, sparse towards -25 and +15.
 VLP32_ELEVATIONS_DEG = np.array(
@@ -108,7 +108,7 @@ def sample_sensor(rng: np.random.Generator, cfg: SimConfig) -> SensorSetup:
         style = STYLES[int(rng.choice(len(probs), p=probs / probs.sum()))]
     else:
         style = cfg.sensor
-    if cfg.twin_lidar not in ("stacked", "inverted"):
+    if cfg.twin_lidar not in TWIN_LIDAR_MOUNTS:
         raise ValueError(f"twin_lidar {cfg.twin_lidar!r}: expected 'stacked' or 'inverted'")
     inverted = style == "vlp32x2" and cfg.twin_lidar == "inverted"
     table = np.deg2rad(VLP32X2_INVERTED_ELEVATIONS_DEG if inverted else _TABLES[style])
