@@ -310,12 +310,24 @@ if [ "$STUDIES" = 1 ]; then
     --data "av1-val:$AV1" --threads 1
   run $BIN/python benchmarks/sim_vs_real.py --presets native+detail,native+detail+peds --sim-frames 20 --sensor vlp32x2 \
     --sets av1-val --real-data "$REAL" --json docs/metrics/sim_vs_real_peds.json
-  # S.9 Evidence: the three worlds with the native world's twin rig inverted, street trees and the pedestrian
-  #     variety on both detail worlds (stopped with the session; measured every 500 steps like S.7).
+  # S.9 The three worlds with the native world's twin rig inverted, street trees and the pedestrian variety on both
+  #     detail worlds, and the dense counterpart in the same worlds, judged by the noise-aware rule
+  #     (docs/TRAINING.md, "The three-world fine-tune with pedestrian variety"); a paired bootstrap over the
+  #     simulated test frames says how much of each class's difference is the draw of those frames.
   run $BIN/fsd train --init fsd/weights/cpu.pt --sim training,training,native --structure-detail 0,1,1 \
     --street-trees 0,0,1 --twin-lidar inverted --pedestrian-variety 0,1,1 --train-proposals 256 --gt-jitter-copies 4 \
     --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 67 --threads 1 \
     --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_three_worlds_peds"
-  run $BIN/python benchmarks/choose_checkpoint.py --run "$RUNS/study_three_worlds_peds" --data "av1-val:$AV1" \
-    --every 500 --max-fp 1.5
+  run $BIN/fsd train --init benchmarks/weights/dense_cpu_mixed.pt --sim training,training,native \
+    --structure-detail 0,1,1 --street-trees 0,0,1 --twin-lidar inverted --pedestrian-variety 0,1,1 \
+    --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 67 --threads 1 \
+    --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_dense_three_worlds_peds"
+  choose_pair PEDS DENSE_PEDS study_three_worlds_peds study_dense_three_worlds_peds
+  run $BIN/python benchmarks/shift_noise.py --checkpoint "fsd/weights/cpu.pt,$PEDS" --data "av1-val:$AV1" --threads 1
+  run $BIN/python benchmarks/tune_real.py --checkpoint "$PEDS" --data "av1-val:$AV1" --only shipped --report 0.4
+  run $BIN/fsd eval --checkpoint "$PEDS" --precision fp32 --data sim:test --frames 200
+  run $BIN/fsd eval --checkpoint "$DENSE_PEDS" --data sim:test --frames 200
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$PEDS,$DENSE_PEDS" --threads 1 --real-data "$REAL"
+  run $BIN/python benchmarks/sim_bootstrap.py --checkpoint "fsd/weights/cpu.pt,$THREE,$PEDS" --frames 200 \
+    --threads 1 --json docs/metrics/sim_bootstrap.json
 fi

@@ -240,20 +240,10 @@ def _key(threshold: float) -> str:
     return f"{threshold:g}"
 
 
-def evaluate(
-    predictions: Sequence[Detections],
-    frames: Sequence[Frame],
-    class_names: Sequence[str] = CLASS_NAMES,
-) -> dict:
-    """Evaluate detections against labelled frames (all boxes in the same frame, gravity-centre format).
-
-    predictions[i] belongs to frames[i]; their labels index ``class_names``. Returns
-    ``{"num_frames", "classes": {name: {"ap_3d": {"0.25", "0.5", "0.7"}, "ap_bev": {...}, "ap_center",
-    "num_gt"}}, "length_breakdown": {"[0,4)", "[4,8)", "[8,12)", "[12,inf)"}}`` with None for undefined APs.
-    """
-    if len(predictions) != len(frames):
-        raise ValueError(f"{len(predictions)} predictions for {len(frames)} frames")
-    class_names = tuple(class_names)
+def _arrays(
+    predictions: Sequence[Detections], frames: Sequence[Frame]
+) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Per frame (det boxes, scores, labels) and (gt boxes, labels, points; 1 each when unknown) as numpy."""
     preds = [
         (
             np.asarray(p.boxes, np.float64).reshape(-1, 7),
@@ -272,31 +262,50 @@ def evaluate(
             else np.ones(len(g_boxes), np.int64)
         )
         gts.append((g_boxes, g_labels, g_points))
+    return preds, gts
+
+
+def _class_data(preds: list, gts: list, c: int) -> tuple[list, list, list]:
+    """One class's per-frame inputs of _iou_ap, _av2_center_ap and heading_errors (label -1 GT ignored)."""
+    iou_data, center_data, heading_data = [], [], []
+    for (d_boxes, d_scores, d_labels), (g_boxes, g_labels, g_points) in zip(preds, gts, strict=True):
+        d_sel = d_labels == c
+        g_sel = (g_labels == c) | (g_labels < 0)
+        iou_data.append(
+            (
+                d_boxes[d_sel],
+                d_scores[d_sel],
+                np.zeros(int(d_sel.sum()), bool),
+                g_boxes[g_sel],
+                g_labels[g_sel] < 0,
+            )
+        )
+        center_data.append((d_boxes[d_sel], d_scores[d_sel], g_boxes[g_labels == c], g_points[g_labels == c]))
+        g_seen = (g_labels == c) & (g_points > 0)
+        heading_data.append((d_boxes[d_sel], d_scores[d_sel], g_boxes[g_seen]))
+    return iou_data, center_data, heading_data
+
+
+def evaluate(
+    predictions: Sequence[Detections],
+    frames: Sequence[Frame],
+    class_names: Sequence[str] = CLASS_NAMES,
+) -> dict:
+    """Evaluate detections against labelled frames (all boxes in the same frame, gravity-centre format).
+
+    predictions[i] belongs to frames[i]; their labels index ``class_names``. Returns
+    ``{"num_frames", "classes": {name: {"ap_3d": {"0.25", "0.5", "0.7"}, "ap_bev": {...}, "ap_center",
+    "num_gt"}}, "length_breakdown": {"[0,4)", "[4,8)", "[8,12)", "[12,inf)"}}`` with None for undefined APs.
+    """
+    if len(predictions) != len(frames):
+        raise ValueError(f"{len(predictions)} predictions for {len(frames)} frames")
+    class_names = tuple(class_names)
+    preds, gts = _arrays(predictions, frames)
 
     classes: dict[str, dict] = {}
     for c, name in enumerate(class_names):
-        iou_data = []
-        center_data = []
-        heading_data = []
-        num_gt = 0
-        for (d_boxes, d_scores, d_labels), (g_boxes, g_labels, g_points) in zip(preds, gts, strict=True):
-            d_sel = d_labels == c
-            g_sel = (g_labels == c) | (g_labels < 0)
-            num_gt += int((g_labels == c).sum())
-            iou_data.append(
-                (
-                    d_boxes[d_sel],
-                    d_scores[d_sel],
-                    np.zeros(int(d_sel.sum()), bool),
-                    g_boxes[g_sel],
-                    g_labels[g_sel] < 0,
-                )
-            )
-            center_data.append(
-                (d_boxes[d_sel], d_scores[d_sel], g_boxes[g_labels == c], g_points[g_labels == c])
-            )
-            g_seen = (g_labels == c) & (g_points > 0)
-            heading_data.append((d_boxes[d_sel], d_scores[d_sel], g_boxes[g_seen]))
+        iou_data, center_data, heading_data = _class_data(preds, gts, c)
+        num_gt = sum(int((g_labels == c).sum()) for _, g_labels, _ in gts)
         ap3d = _iou_ap(iou_data, "3d", IOU_THRESHOLDS)
         apbev = _iou_ap(iou_data, "bev", IOU_THRESHOLDS)
         classes[name] = {
@@ -324,6 +333,135 @@ def evaluate(
         label = f"[{lo:g},{hi:g})" if math.isfinite(hi) else f"[{lo:g},inf)"
         breakdown[label] = _none_if_nan(ap)
     return {"num_frames": len(frames), "classes": classes, "length_breakdown": breakdown}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Paired bootstrap over frames: how much of a difference between checkpoints is the test set's draw
+
+#: The headline simulated AP of each class (the acceptance targets' definition): 3D AP at IoU 0.5 for
+#: vehicles, at 0.25 for pedestrians and cyclists.
+HEADLINE_IOU: dict[str, float] = {"car": 0.5, "truck": 0.5, "bus": 0.5, "pedestrian": 0.25, "cyclist": 0.25}
+
+
+def _weighted_voc_ap(tp: np.ndarray, weight: np.ndarray, num_gt: float) -> float:
+    """voc_ap of score-sorted detections where detection i counts weight[i] times (copies adjacent)."""
+    keep = weight > 0
+    tp, weight = tp[keep], weight[keep].astype(np.float64)
+    if num_gt == 0 or len(tp) == 0:
+        return math.nan if num_gt == 0 else 0.0
+    cum_tp = np.cumsum(np.where(tp, weight, 0.0))
+    cum_fp = np.cumsum(np.where(tp, 0.0, weight))
+    # the copies of one detection are consecutive points of the curve; only the last one's precision and
+    # recall matter for the envelope's area, as the earlier copies lie on the same horizontal or vertical run
+    recall = cum_tp / num_gt
+    precision = cum_tp / (cum_tp + cum_fp)
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    step = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
+
+
+def _flat_outcomes(iou_data: list, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One class's matches at one IoU, score-sorted over all frames: (frame [D], tp [D]) of the counted
+    detections, and the number of non-ignored GT per frame [F]; plus their scores [D]."""
+    frame_ids, scores, tps = [], [], []
+    num_gt = np.zeros(len(iou_data), np.int64)
+    for f, (d_boxes, d_scores, d_ign, g_boxes, g_ign) in enumerate(iou_data):
+        num_gt[f] = int((~g_ign).sum())
+        if len(d_boxes) == 0:
+            continue
+        o = _greedy_match(_pairwise(d_boxes, g_boxes, "3d"), d_scores, g_ign, d_ign, threshold)
+        frame_ids.append(np.full(int(o.counted.sum()), f, np.int64))
+        scores.append(o.scores[o.counted])
+        tps.append(o.tp[o.counted])
+    if not scores:
+        return np.zeros(0, np.int64), np.zeros(0, bool), num_gt, np.zeros(0)
+    sc = np.concatenate(scores)
+    order = np.argsort(-sc, kind="stable")
+    return np.concatenate(frame_ids)[order], np.concatenate(tps)[order], num_gt, sc[order]
+
+
+def paired_bootstrap(
+    predictions: Sequence[Sequence[Detections]],
+    frames: Sequence[Frame],
+    class_names: Sequence[str] = CLASS_NAMES,
+    samples: int = 1000,
+    seed: int = 0,
+    iou: dict[str, float] | None = None,
+    heading_class: str = "car",
+) -> dict:
+    """Paired bootstrap over frames of each class's headline 3D AP (and heading_class's share within 30 deg)
+    for several models evaluated on the same frames.
+
+    predictions[m][i] is model m's detections on frames[i]. Every resample draws len(frames) frames with
+    replacement, the same draw for every model, and recomputes each model's AP on it (a frame drawn k times
+    counts k times: its detections and its GT). Returns ``{"samples", "num_frames", "classes": {name: {"iou",
+    "num_gt", "ap": [m], "std": [m], "diff": [m] (vs model 0: {"mean", "lo", "hi", "below"})}}, "heading":
+    {...same, of the share}}``: lo / hi the 5th / 95th percentile of model m minus model 0, below the share of
+    resamples where model m is lower. Model 0's own diff is all zeros. APs in [0, 1], None when undefined.
+    """
+    if not predictions:
+        raise ValueError("paired_bootstrap needs at least one model's predictions")
+    for p in predictions:
+        if len(p) != len(frames):
+            raise ValueError(f"{len(p)} predictions for {len(frames)} frames")
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    iou = dict(HEADLINE_IOU if iou is None else iou)
+    class_names = tuple(class_names)
+    num_frames = len(frames)
+    rng = np.random.default_rng(seed)
+    weights = np.stack(
+        [np.bincount(rng.integers(0, num_frames, num_frames), minlength=num_frames) for _ in range(samples)]
+    )  # fmt: skip  [S, F]
+    per_model = [_arrays(p, frames) for p in predictions]
+
+    def summarise(values: np.ndarray, full: list[float]) -> dict:  # values [M, S]
+        diff = values - values[:1]
+        ok = ~np.isnan(diff).any(axis=0)
+        out: dict = {"ap": [_none_if_nan(v) for v in full]}
+        if not ok.any():
+            out.update(std=[None] * len(full), diff=[None] * len(full))
+            return out
+        v, d = values[:, ok], diff[:, ok]
+        out["std"] = [float(x) for x in v.std(axis=1, ddof=1)] if v.shape[1] > 1 else [0.0] * len(full)
+        out["diff"] = [
+            {"mean": float(x.mean()), "lo": float(np.percentile(x, 5)), "hi": float(np.percentile(x, 95)),
+             "below": float((x < 0).mean())}
+            for x in d
+        ]  # fmt: skip
+        return out
+
+    classes: dict[str, dict] = {}
+    for c, name in enumerate(class_names):
+        if name not in iou:
+            continue
+        t = iou[name]
+        values = np.zeros((len(predictions), samples))
+        full = []
+        for m, (preds, gts) in enumerate(per_model):
+            frame_ids, tp, num_gt, _ = _flat_outcomes(_class_data(preds, gts, c)[0], t)
+            full.append(_weighted_voc_ap(tp, np.ones(len(tp), np.int64), int(num_gt.sum())))
+            for s in range(samples):
+                w = weights[s]
+                values[m, s] = _weighted_voc_ap(tp, w[frame_ids], float((w * num_gt).sum()))
+        classes[name] = {"iou": t, "num_gt": int(num_gt.sum()), **summarise(values, full)}
+
+    heading: dict = {"class": heading_class}
+    if heading_class in class_names:
+        c = class_names.index(heading_class)
+        values = np.zeros((len(predictions), samples))
+        full = []
+        for m, (preds, gts) in enumerate(per_model):
+            per_frame = [heading_errors([h]) for h in _class_data(preds, gts, c)[2]]
+            hit = np.array([(e < HEADING_OK_RAD).sum() for e in per_frame], np.float64)
+            matched = np.array([len(e) for e in per_frame], np.float64)
+            full.append(float(hit.sum() / matched.sum()) if matched.sum() else math.nan)
+            den = weights @ matched
+            values[m] = np.where(den > 0, (weights @ hit) / np.maximum(den, 1), np.nan)
+        heading.update(summarise(values, full))
+    return {"samples": samples, "num_frames": num_frames, "classes": classes, "heading": heading}
 
 
 def _fmt(value: float | None) -> str:

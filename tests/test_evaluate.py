@@ -232,3 +232,56 @@ def test_heading_errors_full_angle_and_one_metre_match():
     )
     err = heading_errors([(det, np.array([0.5, 0.9, 0.8, 0.9]), gt)])
     np.testing.assert_allclose(np.sort(err), [0.1, 2 * math.pi - 6.0], atol=1e-9)
+
+
+def _bootstrap_world(seed: int = 0, num_frames: int = 30):
+    """Frames of 3 cars each; a model that finds them all with noisy scores and one false positive."""
+    rng = np.random.default_rng(seed)
+    frames, preds = [], []
+    for _ in range(num_frames):
+        cars = [_car(float(x), float(y)) for x, y in rng.uniform(-40, 40, (3, 2))]
+        frames.append(_frame(cars, [CAR] * 3))
+        fp = _car(float(rng.uniform(50, 60)), 0.0)
+        preds.append(_dets(cars + [fp], rng.uniform(0.2, 1.0, 4), [CAR] * 4))
+    return frames, preds
+
+
+def test_weighted_ap_equals_ap_of_duplicated_detections():
+    from fsd.evaluate import _weighted_voc_ap
+
+    rng = np.random.default_rng(3)
+    tp = rng.random(40) < 0.6
+    w = rng.integers(0, 4, 40)
+    dup = np.repeat(tp, w)
+    num_gt = int(tp.sum() * 2)
+    assert _weighted_voc_ap(tp, w, num_gt) == pytest.approx(voc_ap(dup, num_gt))
+    assert _weighted_voc_ap(tp, np.ones(40, np.int64), 25) == pytest.approx(voc_ap(tp, 25))
+
+
+def test_paired_bootstrap_identical_models_differ_by_nothing_and_full_ap_matches_evaluate():
+    from fsd.evaluate import paired_bootstrap
+
+    frames, preds = _bootstrap_world()
+    res = paired_bootstrap([preds, preds], frames, samples=50, seed=1)
+    car = res["classes"]["car"]
+    assert car["ap"][0] == pytest.approx(evaluate(preds, frames)["classes"]["car"]["ap_3d"]["0.5"])
+    assert car["diff"][1] == {"mean": 0.0, "lo": 0.0, "hi": 0.0, "below": 0.0}
+    assert car["std"][0] > 0  # resampling frames moves the AP
+    assert res["classes"]["truck"]["ap"] == [None, None]  # no truck GT
+    assert res["heading"]["ap"] == [1.0, 1.0]
+    json.dumps(res)
+
+
+def test_paired_bootstrap_sees_a_model_that_loses_a_third_of_the_cars():
+    from fsd.evaluate import paired_bootstrap
+
+    frames, preds = _bootstrap_world()
+    worse = [
+        _dets(p.boxes[1:], p.scores[1:], p.labels[1:]) for p in preds
+    ]  # drops the first car of each frame
+    res = paired_bootstrap([preds, worse], frames, samples=200, seed=2)
+    d = res["classes"]["car"]["diff"][1]
+    assert d["hi"] < 0 and d["below"] == 1.0
+    assert d["lo"] <= d["mean"] <= d["hi"]
+    with pytest.raises(ValueError, match="predictions for"):
+        paired_bootstrap([preds, worse[:-1]], frames)

@@ -1,4 +1,5 @@
-"""benchmarks/real_frames.py and benchmarks/sim_vs_real.py: their numbers come from the real evaluation code."""
+"""benchmarks/real_frames.py, sim_vs_real.py and sim_bootstrap.py: their numbers come from the real evaluation
+code."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.real_frames import score_set  # noqa: E402
+from benchmarks.sim_bootstrap import format_bootstrap  # noqa: E402
 from benchmarks.sim_vs_real import frame_stats  # noqa: E402
 from benchmarks.sim_vs_real import main as sim_vs_real_main  # noqa: E402
 from fsd.structures import CLASS_NAMES, Frame  # noqa: E402
@@ -174,3 +176,21 @@ def test_lost_by_stage_accounts_for_every_confident_box():
     assert moved["kept"] + lost == moved["boxes"]
     by_size = moved["moved or gone, small group"] + moved["moved or gone, larger group"]
     assert by_size == moved["proposal moved"] + moved["proposal gone"]
+
+
+def test_sim_bootstrap_table_reports_the_second_model_below_the_first():
+    from fsd.evaluate import paired_bootstrap
+    from fsd.structures import Detections
+
+    car = CLASS_NAMES.index("car")
+    frames, good, bad = [], [], []
+    for i in range(12):
+        boxes = np.array([[10 + i, 5, 0.8, 4, 2, 1.6, 0], [-20, i, 0.8, 4, 2, 1.6, 1]], np.float32)
+        frames.append(Frame(np.zeros((0, 4), np.float32), boxes, np.array([car, car]), f"f{i}"))
+        good.append(Detections(boxes, np.array([0.9, 0.8], np.float32), np.array([car, car])))
+        bad.append(Detections(boxes[:1], np.array([0.9], np.float32), np.array([car])))
+    res = paired_bootstrap([good, bad], frames, samples=30)
+    table = format_bootstrap(res, ["good.pt", "bad.pt"])
+    assert "| car 3D@0.5 (24 GT) | good.pt | 100.0 | 0.0 |" in table
+    assert "| | bad.pt | 50.0 | 0.0 | -50.0 | -50.0 to -50.0 | 100% |" in table.replace("|  |", "| |")
+    assert "car heading <30deg" in table
