@@ -197,6 +197,7 @@ run $BIN/python benchmarks/sim_vs_real.py --checkpoint fsd/weights/cpu.pt --real
   --json docs/metrics/sim_vs_real.json
 run $BIN/python benchmarks/stability.py --checkpoint fsd/weights/cpu.pt --rigid --threads 1 --real-data "$REAL"
 run $BIN/python benchmarks/diagnose_stages.py --checkpoint fsd/weights/cpu.pt --frames 20
+run $BIN/python benchmarks/real_misses.py --checkpoint fsd/weights/cpu.pt --data "av1-val:$AV1" --threads 1
 # The same metrics across CPU kernels and thread counts (docs/BENCHMARKS.md).
 run $BIN/python benchmarks/isa_spread.py --frames 40 --json docs/metrics/isa_spread_fp32.json
 run $BIN/python benchmarks/isa_spread.py --frames 40 --precision bf16 --settings native,avx2 --threads 2 \

@@ -39,6 +39,7 @@ EXTRAS: dict[str, dict[str, Any]] = {
     "city": {"building_height_m": (5.0, 40.0), "building_setback_m": (0.3, 3.0)},
     "inverted": {"twin_lidar": "inverted"},
     "peds": {"pedestrian_variety": 1.0},
+    "vehicles": {"vehicle_variety": 1.0},
 }
 PED = CLASS_NAMES.index("pedestrian")
 
@@ -103,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         default="training,native",
         help="comma list: training, native, benchmark, each with optional +EXTRA parts (EXTRAS: detail, "
         "structure_detail 1; trees, street_trees 1; city, taller buildings closer to the sidewalk; inverted, "
-        "twin_lidar inverted; peds, pedestrian_variety 1), e.g. native+detail+trees",
+        "twin_lidar inverted; peds, pedestrian_variety 1; vehicles, vehicle_variety 1), e.g. native+detail+trees",
     )
     p.add_argument(
         "--sensor", default=None, help="force this sensor style in the simulated presets (e.g. vlp32x2)"

@@ -153,6 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
         "frame): one amount for every world, or one per world",
     )
     tr.add_argument(
+        "--vehicle-variety",
+        default=None,
+        help="simulator: medium trucks (5.5-8 m), vans and large SUVs, queues and rows of parked cars "
+        "(SimConfig.vehicle_variety; 0: off, the default; 1: half the trucks medium, one car in six a van, a "
+        "follower behind a vehicle with probability 0.25): one amount for every world, or one per world",
+    )
+    tr.add_argument(
         "--twin-lidar",
         default=None,
         help="simulator: how the twin VLP-32C style mounts its second sensor (SimConfig.twin_lidar): stacked "

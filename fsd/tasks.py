@@ -167,7 +167,7 @@ def run_train(args):
     if clutter is not None:
         sim_cfgs = [replace(c, street_clutter=clutter) for c in sim_cfgs]
     clutter_used = [c.street_clutter for c in sim_cfgs]
-    for flag in ("structure_detail", "street_trees", "pedestrian_variety"):
+    for flag in ("structure_detail", "street_trees", "pedestrian_variety", "vehicle_variety"):
         sim_cfgs = _per_world(sim_cfgs, flag, getattr(args, flag, None), sim_name)
     sim_cfgs = _per_world(
         sim_cfgs, "twin_lidar", getattr(args, "twin_lidar", None), sim_name, _twin, "stacked or inverted"
@@ -195,6 +195,7 @@ def run_train(args):
             "structure_detail": [c.structure_detail for c in sim_cfgs],
             "street_trees": [c.street_trees for c in sim_cfgs],
             "pedestrian_variety": [c.pedestrian_variety for c in sim_cfgs],
+            "vehicle_variety": [c.vehicle_variety for c in sim_cfgs],
             "twin_lidar": [c.twin_lidar for c in sim_cfgs],
             "data": args.data,
             "real_share": real_share if real_spec else 0.0,

@@ -1,4 +1,4 @@
-"""benchmarks/real_frames.py, sim_vs_real.py and sim_bootstrap.py: their numbers come from the real evaluation
+"""benchmarks/real_frames.py, real_misses.py, sim_vs_real.py and sim_bootstrap.py: their numbers come from the real evaluation
 code."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.real_frames import score_set  # noqa: E402
+from benchmarks.real_misses import misses  # noqa: E402
 from benchmarks.sim_bootstrap import format_bootstrap  # noqa: E402
 from benchmarks.sim_vs_real import frame_stats  # noqa: E402
 from benchmarks.sim_vs_real import main as sim_vs_real_main  # noqa: E402
@@ -194,3 +195,22 @@ def test_sim_bootstrap_table_reports_the_second_model_below_the_first():
     assert "| car 3D@0.5 (24 GT) | good.pt | 100.0 | 0.0 |" in table
     assert "| | bad.pt | 50.0 | 0.0 | -50.0 | -50.0 to -50.0 | 100% |" in table.replace("|  |", "| |")
     assert "car heading <30deg" in table
+
+
+def test_real_misses_sorts_each_counted_object_into_found_low_score_centre_off_or_not_found():
+    from fsd.structures import Detections
+
+    car = CLASS_NAMES.index("car")
+    boxes = np.array([[10, 0, 0.8, 4, 2, 1.6, 0], [20, 5, 0.8, 4, 2, 1.6, 0], [30, -5, 0.8, 4, 2, 1.6, 0],
+                      [40, 10, 0.8, 7, 2.5, 3, 0], [70, 0, 0.8, 4, 2, 1.6, 0]], np.float32)  # fmt: skip
+    frame = Frame(
+        np.zeros((0, 4), np.float32), boxes, np.full(5, car), "f0", np.array([100, 100, 100, 100, 100])
+    )
+    dets = Detections(
+        np.array([boxes[0], boxes[1], boxes[2] + [2, 0, 0, 0, 0, 0, 0], boxes[4]], np.float32),
+        np.array([0.9, 0.2, 0.9, 0.9], np.float32),
+        np.array([car] * 4),
+    )
+    rows = misses([dets], [frame], CLASS_NAMES, 0.4)
+    assert [r["kind"] for r in rows] == ["found", "low score", "centre off", "not found"]  # 70 m: not counted
+    assert rows[2]["nearest"]["distance"] == 2.0 and rows[3]["lwh"][0] == 7.0

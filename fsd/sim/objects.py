@@ -45,10 +45,14 @@ def _wheels(rng, xs, w: float, r: float, half_width: float) -> list[Part]:
     return out
 
 
-def car(rng: np.random.Generator, glass_drop: float = 0.0) -> Model:
+def car(rng: np.random.Generator, glass_drop: float = 0.0, variety: bool = False) -> Model:
     """Passenger car: lower body, glass cabin set back behind a hood, four wheels. l 3.8-5.2, w 1.6-2.0, h 1.4-1.8.
 
-    glass_drop: share of the cabin's returns that are lost (real windows pass or mirror most pulses)."""
+    glass_drop: share of the cabin's returns that are lost (real windows pass or mirror most pulses). With variety
+    (SimConfig.vehicle_variety) one car in six is a van or large SUV: l 4.7-5.6, w 1.85-2.15, h 1.8-2.4, a short
+    hood and a tall cabin reaching the back; variety off draws exactly as before."""
+    if variety and rng.uniform() < 1 / 6:
+        return _van(rng, glass_drop)
     ln, w, h = rng.uniform(3.8, 5.2), rng.uniform(1.6, 2.0), rng.uniform(1.4, 1.8)
     paint = rng.uniform(0.05, 0.8)
     clear = rng.uniform(0.15, 0.3)
@@ -68,11 +72,40 @@ def car(rng: np.random.Generator, glass_drop: float = 0.0) -> Model:
     return (ln, w, h), parts
 
 
-def truck(rng: np.random.Generator) -> Model:
-    """Box truck: cab at the front, a hollow cargo box behind, wheels; l 8-12, w 2.3-2.6, h 3-4."""
-    ln, w, h = rng.uniform(8.0, 12.0), rng.uniform(2.3, 2.6), rng.uniform(3.0, 4.0)
-    cab_len = rng.uniform(1.9, 2.5)
-    cab_h = rng.uniform(2.6, min(3.3, h))
+def _van(rng: np.random.Generator, glass_drop: float) -> Model:
+    """Van or large SUV (a car label): a body with a short hood and a tall cabin to the back, four wheels."""
+    ln, w, h = rng.uniform(4.7, 5.6), rng.uniform(1.85, 2.15), rng.uniform(1.8, 2.4)
+    paint = rng.uniform(0.05, 0.8)
+    clear = rng.uniform(0.18, 0.3)
+    r = rng.uniform(0.33, 0.4)
+    body_top = clear + (h - clear) * rng.uniform(0.35, 0.5)
+    cab_x1 = ln / 2 - ln * rng.uniform(0.1, 0.2)  # a short hood (none on a forward-control van)
+    cab_hw = w / 2 * rng.uniform(0.92, 0.98)
+    parts = [
+        _box(-ln / 2, ln / 2, -w / 2, w / 2, clear, body_top, paint),
+        _box(-ln / 2, cab_x1, -cab_hw, cab_hw, body_top, h, paint),
+    ]
+    if glass_drop > 0:  # the side windows: a glass band on the cabin's upper half
+        parts.append(
+            _box(-ln / 2 + 0.4, cab_x1, -cab_hw, cab_hw, (body_top + h) / 2, h - 0.1, 0.1, glass_drop)
+        )
+    parts += _wheels(rng, (ln / 2 - rng.uniform(0.8, 1.0), -ln / 2 + rng.uniform(0.8, 1.1)), w, r, 0.11)
+    return (ln, w, h), parts
+
+
+def truck(rng: np.random.Generator, variety: bool = False) -> Model:
+    """Box truck: cab at the front, a hollow cargo box behind, wheels; l 8-12, w 2.3-2.6, h 3-4.
+
+    With variety (SimConfig.vehicle_variety) half are medium trucks: l 5.5-8, w 2.1-2.5, h 2.6-3.6, a shorter cab;
+    variety off draws exactly as before."""
+    if variety and rng.uniform() < 0.5:
+        ln, w, h = rng.uniform(5.5, 8.0), rng.uniform(2.1, 2.5), rng.uniform(2.6, 3.6)
+        cab_len = rng.uniform(1.6, 2.2)
+        cab_h = rng.uniform(2.2, min(3.0, h))
+    else:
+        ln, w, h = rng.uniform(8.0, 12.0), rng.uniform(2.3, 2.6), rng.uniform(3.0, 4.0)
+        cab_len = rng.uniform(1.9, 2.5)
+        cab_h = rng.uniform(2.6, min(3.3, h))
     gap = rng.uniform(0.2, 0.5)
     cargo_z0 = rng.uniform(0.9, 1.1)
     cab_hw = w / 2 * rng.uniform(0.92, 1.0)
@@ -81,7 +114,9 @@ def truck(rng: np.random.Generator) -> Model:
         _box(-ln / 2, ln / 2 - cab_len - gap, -w / 2, w / 2, cargo_z0, h, rng.uniform(0.2, 0.9)),
     ]
     r = 0.5
-    axles = (ln / 2 - cab_len / 2, -ln / 2 + 1.2, -ln / 2 + 1.2 + 2 * r + 0.15)
+    axles: tuple[float, ...] = (ln / 2 - cab_len / 2, -ln / 2 + 1.2, -ln / 2 + 1.2 + 2 * r + 0.15)
+    if ln < 8.0:  # a medium truck: one rear axle
+        axles = (ln / 2 - cab_len / 2, -ln / 2 + 1.3)
     parts += _wheels(rng, axles, w, r, 0.15)
     return (ln, w, h), parts
 

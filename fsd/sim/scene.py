@@ -236,7 +236,7 @@ class _Layout:
 
 
 def _vehicle_pose(rng: np.random.Generator, road: Road, r: float, width: float, modes: dict[str, float]):
-    """A road-frame pose (u, v, relative yaw) for a vehicle in one of the modes lane/parked/cross/lot."""
+    """A road-frame pose (u, v, relative yaw, the mode drawn) for a vehicle in one of the modes lane/parked/cross/lot."""
     names = list(modes)
     p = np.array([modes[n] for n in names])
     mode = names[int(rng.choice(len(names), p=p / p.sum()))]
@@ -246,20 +246,40 @@ def _vehicle_pose(rng: np.random.Generator, road: Road, r: float, width: float, 
         side = rng.choice([-1.0, 1.0])
         u = road.cross_u + side * (lane + 0.5) * lw * 0.9
         v = road.v_c + rng.uniform(-r, r)
-        return u, v, side * np.pi / 2 + rng.normal(0, 0.05)
+        return u, v, side * np.pi / 2 + rng.normal(0, 0.05), mode
     u = rng.uniform(-r, r)
     if mode == "parked":
         side = rng.choice([-1.0, 1.0])
         v = road.v_c + side * (hw - width / 2 - rng.uniform(0.1, 0.4))
-        return u, v, (0.0 if side < 0 else np.pi) + rng.normal(0, 0.03)
+        return u, v, (0.0 if side < 0 else np.pi) + rng.normal(0, 0.03), mode
     if mode == "lot":
         side = rng.choice([-1.0, 1.0])
         v = road.v_c + side * rng.uniform(hw + road.sidewalk + 3.0, hw + road.sidewalk + 30.0)
-        return u, v, rng.uniform(-np.pi, np.pi)
+        return u, v, rng.uniform(-np.pi, np.pi), mode
     lane = int(rng.integers(0, road.lanes))
     side = rng.choice([-1.0, 1.0])  # -1: ego direction (right of centre), +1: oncoming
     v = road.v_c + side * (road.median / 2 + (lane + 0.5) * lw) + rng.normal(0, 0.25)
-    return u, v, (0.0 if side < 0 else np.pi) + rng.normal(0, 0.04)
+    return u, v, (0.0 if side < 0 else np.pi) + rng.normal(0, 0.04), "lane"
+
+
+def _place_followers(
+    lay: _Layout, length: float, u: float, v: float, rel_yaw: float, mode: str, amount: float, make
+) -> None:
+    """SimConfig.vehicle_variety: behind a placed vehicle, with probability 0.25 x amount, a car (make()) in the same
+    lane and direction 0.8-4 m behind it (0.8-2 m bumper to bumper when parked), then the same behind that one, up
+    to 4: queues at junctions and rows of parked cars. A follower that does not fit ends the queue."""
+    rng = lay.rng
+    for _ in range(4):
+        if rng.uniform() >= 0.25 * amount:
+            return
+        model = make()
+        gap = rng.uniform(0.8, 2.0) if mode == "parked" else rng.uniform(1.0, 4.0)
+        step = length / 2 + gap + model[0][0] / 2
+        u, v = u - step * np.cos(rel_yaw), v - step * np.sin(rel_yaw)
+        rel_yaw = rel_yaw + rng.normal(0, 0.03)
+        if not lay.place_road(model, u, v, rel_yaw, CAR, 0.3):
+            return
+        length = model[0][0]
 
 
 def _place_buildings(lay: _Layout, side: float) -> None:
@@ -594,14 +614,20 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
         return float(rng.uniform(0.3, 0.8)) if cfg.structure_detail > 0 else 0.0
 
     tries = 25
+    vv = cfg.vehicle_variety
     plan = [
         (
             CAR,
             count(cfg.num_cars),
-            lambda: objects.car(rng, glass()),
+            lambda: objects.car(rng, glass(), vv > 0),
             dict(lane=0.55, parked=0.2, cross=0.15, lot=lot),
         ),
-        (TRUCK, count(cfg.num_trucks), lambda: objects.truck(rng), dict(lane=0.7, parked=0.15, cross=0.15)),
+        (
+            TRUCK,
+            count(cfg.num_trucks),
+            lambda: objects.truck(rng, vv > 0),
+            dict(lane=0.7, parked=0.15, cross=0.15),
+        ),
         (
             BUS,
             count(cfg.num_buses),
@@ -621,8 +647,12 @@ def build_scene(rng: np.random.Generator, cfg: SimConfig) -> Scene:
         for _ in range(n):
             model = make()
             for _ in range(tries):
-                u, v, yaw = _vehicle_pose(rng, road, r, model[0][1], modes)
+                u, v, yaw, mode = _vehicle_pose(rng, road, r, model[0][1], modes)
                 if lay.place_road(model, u, v, yaw, owner, 0.4):
+                    if vv > 0 and owner >= 0 and mode != "lot":
+                        _place_followers(
+                            lay, model[0][0], u, v, yaw, mode, vv, lambda: objects.car(rng, glass(), True)
+                        )
                     break
     variety = cfg.pedestrian_variety > 0
     for _ in range(count(cfg.num_pedestrians)):

@@ -349,3 +349,47 @@ def test_pedestrian_variety_is_off_by_default_and_adds_children_groups_and_carri
     (n_off, low_off, close_off), (n_on, low_on, close_on) = stats
     assert low_off > 1.5 and low_on < 1.45  # the label box adds a few cm above the head
     assert n_on > 1.5 * n_off and close_on >= close_off + 5
+
+
+def test_vehicle_variety_is_off_by_default_and_adds_medium_trucks_vans_and_queues():
+    """SimConfig.vehicle_variety: off, every truck is 8-12 m long and every car at most 5.2 m (plus the label
+    margin), and the frames are those of the base world; on, there are medium trucks, vans, more cars, and cars
+    right behind another car in the same direction (queues and parked rows), each return inside its box."""
+    from fsd.sim.simulate import points_in_boxes
+
+    assert SimConfig().vehicle_variety == 0.0 and SimConfig.native().vehicle_variety == 0.0
+    base = simulate(0, SimConfig.native())
+    off = simulate(0, replace(SimConfig.native(), vehicle_variety=0.0))
+    assert np.array_equal(base.frame.points, off.frame.points)
+    car, truck = CLASS_NAMES.index("car"), CLASS_NAMES.index("truck")
+    stats = []
+    for variety in (0.0, 1.0):
+        trucks, cars, followers, outside, owned = [], [], 0, 0, 0
+        for seed in range(4):
+            r = simulate(seed, replace(SimConfig.native(), vehicle_variety=variety))
+            b, lab = r.frame.boxes, r.frame.labels
+            trucks += list(b[lab == truck, 3])
+            c = b[lab == car]
+            cars += list(c[:, 3])
+            for i in range(
+                len(c)
+            ):  # another car whose centre lies 0.8-4.5 m beyond the two half-lengths, ahead
+                d = c[:, :2] - c[i, :2]
+                along = d @ np.array([np.cos(c[i, 6]), np.sin(c[i, 6])])
+                across = d @ np.array([-np.sin(c[i, 6]), np.cos(c[i, 6])])
+                gap = along - (c[i, 3] + c[:, 3]) / 2
+                same_dir = np.cos(c[:, 6] - c[i, 6]) > 0.99
+                followers += int(((gap > 0.7) & (gap < 4.5) & (np.abs(across) < 0.3) & same_dir).any())
+            if variety:
+                inside = points_in_boxes(r.frame.points, r.frame.boxes)
+                for j in np.nonzero((lab == car) | (lab == truck))[0]:
+                    mine = r.owner == j
+                    owned += int(mine.sum())
+                    outside += int((mine & ~inside[:, j]).sum())
+        stats.append((trucks, cars, followers))
+        if variety:
+            assert owned > 1000 and outside <= 0.02 * owned, (outside, owned)
+    (trucks_off, cars_off, follow_off), (trucks_on, cars_on, follow_on) = stats
+    assert min(trucks_off) > 8.0 and max(cars_off) < 5.35
+    assert min(trucks_on) < 8.0 and max(cars_on) > 5.35 and len(cars_on) > len(cars_off)
+    assert follow_on >= follow_off + 4
