@@ -313,7 +313,7 @@ if [ "$STUDIES" = 1 ]; then
     --sets av1-val --real-data "$REAL" --json docs/metrics/sim_vs_real_peds.json
   # S.9 The three worlds with the native world's twin rig inverted, street trees and the pedestrian variety on both
   #     detail worlds, and the dense counterpart in the same worlds, judged by the noise-aware rule
-  #     (docs/TRAINING.md, "The three-world fine-tune with pedestrian variety"); a paired bootstrap over the
+  #     (docs/TRAINING.md, "The third session of 2026-12-25"); a paired bootstrap over the
   #     simulated test frames says how much of each class's difference is the draw of those frames.
   run $BIN/fsd train --init fsd/weights/cpu.pt --sim training,training,native --structure-detail 0,1,1 \
     --street-trees 0,0,1 --twin-lidar inverted --pedestrian-variety 0,1,1 --train-proposals 256 --gt-jitter-copies 4 \
@@ -331,4 +331,23 @@ if [ "$STUDIES" = 1 ]; then
   run $BIN/python benchmarks/real_frames.py --checkpoint "$PEDS,$DENSE_PEDS" --threads 1 --real-data "$REAL"
   run $BIN/python benchmarks/sim_bootstrap.py --checkpoint "fsd/weights/cpu.pt,$THREE,$PEDS" --frames 200 \
     --threads 1 --json docs/metrics/sim_bootstrap.json
+  # S.10 S.9's world plus the vehicle variety (medium trucks, vans, queues and parked rows) on both detail worlds,
+  #     from the weights shipped at d659625, and its dense counterpart; judged like S.9, bound (3) paired.
+  run $BIN/python benchmarks/sim_vs_real.py --presets native+detail,native+detail+vehicles --sim-frames 20 \
+    --sensor vlp32x2 --sets av1-val --real-data "$REAL" --json docs/metrics/sim_vs_real_vehicles.json
+  run $BIN/fsd train --init fsd/weights/cpu.pt --sim training,training,native --structure-detail 0,1,1 \
+    --street-trees 0,0,1 --twin-lidar inverted --pedestrian-variety 0,1,1 --vehicle-variety 0,1,1 --train-proposals 256 \
+    --gt-jitter-copies 4 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 --seed 68 \
+    --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_vehicles"
+  run $BIN/fsd train --init benchmarks/weights/dense_cpu_mixed.pt --sim training,training,native \
+    --structure-detail 0,1,1 --street-trees 0,0,1 --twin-lidar inverted --pedestrian-variety 0,1,1 \
+    --vehicle-variety 0,1,1 --data "sim+av1-train:$AV1" --real-share 0.4 --trans-xy 3 --steps 2500 --lr 3e-4 \
+    --seed 68 --threads 1 --ckpt-every 250 --keep-checkpoints --out "$RUNS/study_dense_vehicles"
+  choose_pair VEHICLES DENSE_VEHICLES study_vehicles study_dense_vehicles
+  run $BIN/python benchmarks/shift_noise.py --checkpoint "fsd/weights/cpu.pt,$VEHICLES" --data "av1-val:$AV1" --threads 1
+  run $BIN/python benchmarks/tune_real.py --checkpoint "$VEHICLES" --data "av1-val:$AV1" --only shipped --report 0.4
+  run $BIN/python benchmarks/sim_bootstrap.py --checkpoint "fsd/weights/cpu.pt,$VEHICLES" --frames 200 --threads 1
+  run $BIN/python benchmarks/real_misses.py --checkpoint "$VEHICLES" --data "av1-val:$AV1" --threads 1
+  run $BIN/fsd eval --checkpoint "$DENSE_VEHICLES" --data sim:test --frames 200
+  run $BIN/python benchmarks/real_frames.py --checkpoint "$VEHICLES,$DENSE_VEHICLES" --threads 1 --real-data "$REAL"
 fi
