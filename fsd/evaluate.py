@@ -70,7 +70,11 @@ def voc_ap(tp: np.ndarray, num_gt: int) -> float:
     """
     if num_gt == 0 or len(tp) == 0:
         return math.nan if num_gt == 0 else 0.0
-    cum_tp, cum_fp = _cumulative(tp)
+    return _envelope_area(*_cumulative(tp), num_gt)
+
+
+def _envelope_area(cum_tp: np.ndarray, cum_fp: np.ndarray, num_gt: float) -> float:
+    """Area under the precision envelope of a score-sorted curve given its cumulative TP and FP counts."""
     recall = cum_tp / num_gt
     precision = cum_tp / (cum_tp + cum_fp)
     mrec = np.concatenate([[0.0], recall, [1.0]])
@@ -349,22 +353,14 @@ def _weighted_voc_ap(tp: np.ndarray, weight: np.ndarray, num_gt: float) -> float
     tp, weight = tp[keep], weight[keep].astype(np.float64)
     if num_gt == 0 or len(tp) == 0:
         return math.nan if num_gt == 0 else 0.0
-    cum_tp = np.cumsum(np.where(tp, weight, 0.0))
-    cum_fp = np.cumsum(np.where(tp, 0.0, weight))
     # the copies of one detection are consecutive points of the curve; only the last one's precision and
     # recall matter for the envelope's area, as the earlier copies lie on the same horizontal or vertical run
-    recall = cum_tp / num_gt
-    precision = cum_tp / (cum_tp + cum_fp)
-    mrec = np.concatenate([[0.0], recall, [1.0]])
-    mpre = np.concatenate([[0.0], precision, [0.0]])
-    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
-    step = np.nonzero(mrec[1:] != mrec[:-1])[0]
-    return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
+    return _envelope_area(np.cumsum(np.where(tp, weight, 0.0)), np.cumsum(np.where(tp, 0.0, weight)), num_gt)
 
 
-def _flat_outcomes(iou_data: list, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _flat_outcomes(iou_data: list, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One class's matches at one IoU, score-sorted over all frames: (frame [D], tp [D]) of the counted
-    detections, and the number of non-ignored GT per frame [F]; plus their scores [D]."""
+    detections, and the number of non-ignored GT per frame [F]."""
     frame_ids, scores, tps = [], [], []
     num_gt = np.zeros(len(iou_data), np.int64)
     for f, (d_boxes, d_scores, d_ign, g_boxes, g_ign) in enumerate(iou_data):
@@ -376,10 +372,9 @@ def _flat_outcomes(iou_data: list, threshold: float) -> tuple[np.ndarray, np.nda
         scores.append(o.scores[o.counted])
         tps.append(o.tp[o.counted])
     if not scores:
-        return np.zeros(0, np.int64), np.zeros(0, bool), num_gt, np.zeros(0)
-    sc = np.concatenate(scores)
-    order = np.argsort(-sc, kind="stable")
-    return np.concatenate(frame_ids)[order], np.concatenate(tps)[order], num_gt, sc[order]
+        return np.zeros(0, np.int64), np.zeros(0, bool), num_gt
+    order = np.argsort(-np.concatenate(scores), kind="stable")
+    return np.concatenate(frame_ids)[order], np.concatenate(tps)[order], num_gt
 
 
 def paired_bootstrap(
@@ -441,7 +436,7 @@ def paired_bootstrap(
         values = np.zeros((len(predictions), samples))
         full = []
         for m, (preds, gts) in enumerate(per_model):
-            frame_ids, tp, num_gt, _ = _flat_outcomes(_class_data(preds, gts, c)[0], t)
+            frame_ids, tp, num_gt = _flat_outcomes(_class_data(preds, gts, c)[0], t)
             full.append(_weighted_voc_ap(tp, np.ones(len(tp), np.int64), int(num_gt.sum())))
             for s in range(samples):
                 w = weights[s]

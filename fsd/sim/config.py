@@ -117,8 +117,8 @@ class SimConfig:
     # trucks, its cars at most 5.2 m, and its vehicles stand apart): half the trucks are 5.5-8 m medium trucks, one
     # car in six a van or large SUV (4.7-5.6 m, up to 2.4 m tall), and each vehicle in a lane, parked at the kerb or
     # on the cross road is followed, with probability 0.25 x the value (again for the follower, up to 4), by a car
-    # 0.8-4 m behind it in the same lane: queues at junctions and rows of parked cars, the far ones hidden behind the
-    # near. 0 turns it off and leaves every frame bit-identical.
+    # 1-4 m behind it in the same lane (0.8-2 m when parked): queues at junctions and rows of parked cars, the far
+    # ones hidden behind the near. 0 turns it off and leaves every frame bit-identical.
     vehicle_variety: float = 0.0
     # Buildings along the road: height above the ground and setback behind the sidewalk, uniform ranges.
     building_height_m: Range = (3.0, 25.0)

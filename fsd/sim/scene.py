@@ -266,7 +266,7 @@ def _place_followers(
     lay: _Layout, length: float, u: float, v: float, rel_yaw: float, mode: str, amount: float, make
 ) -> None:
     """SimConfig.vehicle_variety: behind a placed vehicle, with probability 0.25 x amount, a car (make()) in the same
-    lane and direction 0.8-4 m behind it (0.8-2 m bumper to bumper when parked), then the same behind that one, up
+    lane and direction 1-4 m behind it (0.8-2 m bumper to bumper when parked), then the same behind that one, up
     to 4: queues at junctions and rows of parked cars. A follower that does not fit ends the queue."""
     rng = lay.rng
     for _ in range(4):
